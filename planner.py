@@ -1,0 +1,616 @@
+"""planner.py — the Diffusion Action Planner (DAP) of SSI-Policy (paper §III-D, the fusion-network figure).
+
+Two halves:
+1. Multi-modal fusion. Per view and observation step, one small CNN per image modality (RGB, depth features,
+   layout map) maps its input to an n×n grid of `width`-d features; the modalities of a view are concatenated on
+   channels and one shared MLP turns each cell into a spatial token. Every track (H'×2) becomes a trajectory token.
+   A [CLS] token, positional and modality-type encodings, a pre-norm Transformer on F.scaled_dot_product_attention;
+   the CLS outputs of the To observation steps, each concatenated with the normalised proprio, form the structured
+   scene vector s_t of size To·(width + d_p).
+2. Action diffusion. Diffusion Policy's ConditionalUnet1D (Conv1d–GroupNorm(8)–Mish, FiLM from [step embedding ‖ s_t])
+   predicts the noise of a normalised (H, 7) action chunk; `NoiseScheduler` reproduces diffusers' DDPMScheduler /
+   DDIMScheduler numbers with Diffusion Policy's settings (squaredcos_cap_v2, clip_sample, epsilon, fixed_small;
+   DDIM eta 0, leading spacing, set_alpha_to_one, steps_offset 0).
+
+Public API
+    PlannerConfig.paper(**overrides) / PlannerConfig.cpu(**overrides); VARIANTS (switch sets for the experiments)
+    DAP(cfg): set_normalizer(actions, proprio), encode(obs) -> s_t, compute_loss(obs, actions) -> loss,
+              predict_action(obs, num_steps=16, method="ddim", generator=None) -> (B, H, 7) in real units
+    NoiseScheduler(num_train_steps=100): alphas_cumprod, add_noise(x0, noise, t), sample(eps_fn, x_T, num_steps, ...)
+    EMA(model), make_optimizer(model, total_steps) -> (AdamW, LambdaLR), train_step(model, ema, opt, sched, obs, actions)
+    Policy(model, num_steps=16, method="ddim"): reset(), act(obs_step) -> (7,) action
+    bench(cfg, batch=64, repeats=5) -> dict(params, train_samples_per_s, chunk_ms_ddim16, chunk_ms_ddpm100, threads)
+
+obs is a dict of float32 tensors; only the enabled modalities are needed:
+    "rgb" (B, To, V, 3, H, W) in [0, 1]   "depth" (B, To, V, C, h, w)   "layout" (B, To, V, 1, h, w) in [0, 1]
+    "tracks" (B, To, V, N, H', 2) (x, y) in [0, 1]   "proprio" (B, To, d_p)
+Image inputs of any resolution are resized to the config's size (a no-op when the caller caches at that size).
+
+Example
+    cfg = PlannerConfig.cpu(proprio_dim=17, depth_channels=32)
+    model = DAP(cfg); model.set_normalizer(all_actions, all_proprio)
+    ema = EMA(model); opt, sched = make_optimizer(model, total_steps=5000)
+    for obs, actions in batches: train_step(model, ema, opt, sched, obs, actions)
+    policy = Policy(ema.model); policy.reset(); action = policy.act(obs_step)
+"""
+from __future__ import annotations
+
+import collections
+import copy
+import dataclasses
+import math
+import statistics
+import time
+from typing import Callable
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+# ----------------------------------------------------------------------------------------------------------- config
+@dataclasses.dataclass
+class PlannerConfig:
+    views: int = 2
+    n_obs_steps: int = 2                 # To
+    horizon: int = 16                    # H, actions per predicted chunk
+    n_action_steps: int = 8              # executed per chunk: pred[To-1 : To-1+n_action_steps]
+    action_dim: int = 7
+    proprio_dim: int = 9                 # 0 = no proprio; the lead sets the simulator's size
+    use_rgb: bool = True
+    use_depth: bool = True
+    use_layout: bool = True
+    use_tracks: bool = True
+    image_size: int = 128                # RGB is resized to this
+    depth_channels: int = 64             # C of the depth module's features
+    depth_size: int = 32                 # depth features are resized to this
+    layout_size: int = 128               # the layout map is resized to this
+    feat_dim: int = 128                  # channels of each modality's grid features (the paper: 128)
+    rgb_base: int = 32                   # channels of the RGB CNN's first conv, doubling per stride-2 conv up to width
+    n_points: int = 64                   # tracked points per view
+    track_horizon: int = 16              # H'
+    grid: int = 8                        # n_h = n_w
+    width: int = 128
+    layers: int = 7
+    heads: int = 8
+    mlp_ratio: int = 4
+    down_dims: tuple = (256, 512, 1024)
+    kernel_size: int = 5
+    step_embed_dim: int = 128
+    num_train_steps: int = 100
+    lr: float = 5e-4
+    betas: tuple = (0.95, 0.999)
+    weight_decay: float = 1e-6
+    warmup: int = 500
+    ema_power: float = 0.75
+    ema_max: float = 0.9999
+
+    @classmethod
+    def paper(cls, **overrides) -> "PlannerConfig":
+        """The paper's shape: 128² inputs, 8×8×128 grids, 7-layer transformer, 64 points per view, 100 DDPM steps."""
+        return cls._make({}, overrides)
+
+    @classmethod
+    def cpu(cls, **overrides) -> "PlannerConfig":
+        """Sized so a 10-task planner trains in ~20 min on 2 cores (measured figures in the comments)."""
+        return cls._make(dict(
+            # Earlier probe (DESIGN.md) with 64² RGB / 4×4 / 4 layers / 16 points: 50–64 samples/s. The cuts below:
+            image_size=64,                   # 4× fewer pixels than 128²; 64² still shows the objects and gripper
+            rgb_base=16,                     # lean stem 16-32-64-128: the first conv's output dominates a CNN's cost
+            depth_size=16, layout_size=16,   # a blurry box map / coarse depth needs little resolution: at 16² the
+                                             # two extra CNNs cost ~1/10 of the RGB one instead of as much
+            grid=4,                          # 16 spatial tokens per view instead of 64
+            n_points=16,                     # 32 track tokens instead of 128 (with the grid: 65 tokens, not 257)
+            layers=3, heads=4, mlp_ratio=2,  # transformer FLOPs ∝ layers·(4+2·mlp)·d²·tokens: ~4× below paper
+            down_dims=(64, 128, 256),        # the U-Net is ~7% of a step at the paper width and dominates the
+                                             # DDIM latency at batch 1; 64/128/256 keeps a chunk well under 30 ms
+            warmup=100,                      # short runs (a few thousand steps) cannot spend 500 on warm-up
+        ), overrides)
+
+    @classmethod
+    def _make(cls, preset: dict, overrides: dict) -> "PlannerConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        bad = sorted(set(overrides) - names)
+        if bad:
+            raise ValueError(f"unknown PlannerConfig field(s) {bad}; valid: {sorted(names)}")
+        return cls(**{**preset, **overrides})
+
+    def __post_init__(self):
+        self.down_dims, self.betas = tuple(self.down_dims), tuple(self.betas)
+        checks = [
+            (self.use_rgb or self.use_depth or self.use_layout or self.use_tracks,
+             "at least one of use_rgb/use_depth/use_layout/use_tracks must be True"),
+            (self.width % self.heads == 0, f"width {self.width} must be divisible by heads {self.heads}"),
+            (self.horizon % 2 ** (len(self.down_dims) - 1) == 0,
+             f"horizon {self.horizon} must be divisible by 2**(len(down_dims)-1) = {2 ** (len(self.down_dims) - 1)}"),
+            (all(d % 8 == 0 for d in self.down_dims), f"down_dims {self.down_dims} must be multiples of 8 (GroupNorm(8))"),
+            (self.n_obs_steps - 1 + self.n_action_steps <= self.horizon,
+             f"n_obs_steps-1+n_action_steps = {self.n_obs_steps - 1 + self.n_action_steps} exceeds horizon {self.horizon}"),
+        ]
+        for size, name in [(self.image_size, "image_size"), (self.depth_size, "depth_size"),
+                           (self.layout_size, "layout_size")]:
+            checks.append((size >= self.grid and size % self.grid == 0 and _is_pow2(size // self.grid),
+                           f"{name} {size} must be grid {self.grid} times a power of two"))
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(msg)
+
+    def arch(self) -> dict:
+        """The fields that shape the weights (what a state_dict must agree on)."""
+        train_only = {"n_action_steps", "lr", "betas", "weight_decay", "warmup", "ema_power", "ema_max"}
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in train_only}
+
+
+# The experiments' variants as switch sets: PlannerConfig.cpu(**VARIANTS["dp"]).
+VARIANTS = {
+    "full": dict(use_rgb=True, use_depth=True, use_layout=True, use_tracks=True),
+    "ssi": dict(use_rgb=False, use_depth=True, use_layout=True, use_tracks=True),      # SSI only, no RGB
+    "dp": dict(use_rgb=True, use_depth=False, use_layout=False, use_tracks=False),     # Diffusion Policy baseline
+    "atm": dict(use_rgb=True, use_depth=False, use_layout=False, use_tracks=True),     # ATM-like
+    "motion_depth": dict(use_rgb=False, use_depth=True, use_layout=False, use_tracks=True),
+    "motion_layout": dict(use_rgb=False, use_depth=False, use_layout=True, use_tracks=True),
+}
+
+
+def _is_pow2(n: int) -> bool:
+    return n >= 1 and n & (n - 1) == 0
+
+
+# --------------------------------------------------------------------------------------------------------- scheduler
+class NoiseScheduler:
+    """DDPM/DDIM with diffusers' numbers and Diffusion Policy's settings (no diffusers dependency).
+
+    betas: squaredcos_cap_v2 (max beta 0.999), alphas_cumprod in float32 as diffusers keeps them.
+    Sampling with n steps uses 'leading' spacing: t = (n-1)·k, ..., k, 0 with k = T // n, previous t = t − k, and
+    alpha_cumprod of a negative t is 1 (diffusers' `one` for DDPM, `set_alpha_to_one` for DDIM).
+    """
+
+    def __init__(self, num_train_steps: int = 100):
+        self.num_train_steps = num_train_steps
+
+        def alpha_bar(s):
+            return math.cos((s + 0.008) / 1.008 * math.pi / 2) ** 2
+        T = num_train_steps
+        betas = [min(1 - alpha_bar((i + 1) / T) / alpha_bar(i / T), 0.999) for i in range(T)]
+        self.betas = torch.tensor(betas, dtype=torch.float32)
+        self.alphas_cumprod = torch.cumprod(1.0 - self.betas, dim=0)
+
+    def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """q(x_t | x_0): sqrt(ᾱ_t)·x0 + sqrt(1−ᾱ_t)·noise; t (B,) long, x0 (B, ...)."""
+        a = self.alphas_cumprod.to(x0.device)[t].view(-1, *([1] * (x0.dim() - 1)))
+        return a.sqrt() * x0 + (1 - a).sqrt() * noise
+
+    def timesteps(self, num_steps: int) -> list[int]:
+        if not 1 <= num_steps <= self.num_train_steps:
+            raise ValueError(f"num_steps {num_steps} must be in 1..{self.num_train_steps}")
+        k = self.num_train_steps // num_steps
+        return [i * k for i in reversed(range(num_steps))]
+
+    @torch.no_grad()
+    def sample(self, eps_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x_T: torch.Tensor,
+               num_steps: int, method: str = "ddpm", generator: torch.Generator | None = None) -> torch.Tensor:
+        """Run the reverse process from x_T; eps_fn(x_t, t (B,) long) -> predicted noise. Returns x_0."""
+        if method not in ("ddpm", "ddim"):
+            raise ValueError(f"method {method!r} must be one of 'ddpm', 'ddim'")
+        k = self.num_train_steps // num_steps
+        acp = self.alphas_cumprod.to(x_T.device)
+        one = torch.ones((), device=x_T.device)
+        x = x_T
+        for t in self.timesteps(num_steps):
+            eps = eps_fn(x, torch.full((x.shape[0],), t, dtype=torch.long, device=x.device))
+            a_t = acp[t]
+            a_prev = acp[t - k] if t - k >= 0 else one
+            x0 = ((x - (1 - a_t).sqrt() * eps) / a_t.sqrt()).clamp(-1, 1)   # clip_sample
+            if method == "ddim":   # eta 0; the model's eps is used as given (use_clipped_model_output=False)
+                x = a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
+            else:                  # posterior mean of q(x_{t-k} | x_t, x0), fixed_small variance
+                alpha_t = a_t / a_prev
+                beta_t = 1 - alpha_t
+                x = (a_prev.sqrt() * beta_t / (1 - a_t)) * x0 + (alpha_t.sqrt() * (1 - a_prev) / (1 - a_t)) * x
+                if t > 0:
+                    var = ((1 - a_prev) / (1 - a_t) * beta_t).clamp(min=1e-20)
+                    noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+                    x = x + var.sqrt() * noise
+        return x
+
+
+# ------------------------------------------------------------------------------------------------------- the U-Net
+class _SinusoidalEmb(nn.Module):
+    def __init__(self, dim: int):
+        super().__init__()
+        half = dim // 2
+        self.register_buffer("freqs", torch.exp(torch.arange(half) * -(math.log(10000) / (half - 1))), persistent=False)
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        e = t.float()[:, None] * self.freqs[None]
+        return torch.cat([e.sin(), e.cos()], dim=-1)
+
+
+def _conv_block(cin: int, cout: int, k: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv1d(cin, cout, k, padding=k // 2), nn.GroupNorm(8, cout), nn.Mish())
+
+
+class _CondResBlock(nn.Module):
+    """Two conv blocks; FiLM (scale·x + bias) from the condition after the first (Diffusion Policy)."""
+
+    def __init__(self, cin: int, cout: int, cond_dim: int, k: int):
+        super().__init__()
+        self.block1, self.block2 = _conv_block(cin, cout, k), _conv_block(cout, cout, k)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * cout))
+        self.residual = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        return self.block2(scale * self.block1(x) + bias) + self.residual(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """(B, H, A) noisy chunk, t (B,), global cond (B, G) -> predicted noise (B, H, A)."""
+
+    def __init__(self, action_dim: int, cond_dim: int, down_dims: tuple, kernel_size: int, step_embed_dim: int):
+        super().__init__()
+        d = step_embed_dim
+        self.step_emb = nn.Sequential(_SinusoidalEmb(d), nn.Linear(d, 4 * d), nn.Mish(), nn.Linear(4 * d, d))
+        c, k = d + cond_dim, kernel_size
+        dims = [action_dim, *down_dims]
+        pairs = list(zip(dims[:-1], dims[1:]))
+        self.down = nn.ModuleList()
+        for i, (a, b) in enumerate(pairs):
+            last = i == len(pairs) - 1
+            self.down.append(nn.ModuleList([_CondResBlock(a, b, c, k), _CondResBlock(b, b, c, k),
+                                            nn.Identity() if last else nn.Conv1d(b, b, 3, 2, 1)]))
+        self.mid = nn.ModuleList([_CondResBlock(dims[-1], dims[-1], c, k), _CondResBlock(dims[-1], dims[-1], c, k)])
+        self.up = nn.ModuleList()
+        for i, (a, b) in enumerate(reversed(pairs[1:])):
+            last = i == len(pairs) - 1   # as Diffusion Policy: never true, so every up level upsamples
+            self.up.append(nn.ModuleList([_CondResBlock(2 * b, a, c, k), _CondResBlock(a, a, c, k),
+                                          nn.Identity() if last else nn.ConvTranspose1d(a, a, 4, 2, 1)]))
+        self.final = nn.Sequential(_conv_block(down_dims[0], down_dims[0], k), nn.Conv1d(down_dims[0], action_dim, 1))
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        g = torch.cat([self.step_emb(t), cond], dim=-1)
+        x = x.transpose(1, 2)
+        skips = []
+        for res1, res2, down in self.down:
+            x = res2(res1(x, g), g)
+            skips.append(x)
+            x = down(x)
+        for res in self.mid:
+            x = res(x, g)
+        for res1, res2, up in self.up:   # the finest skip is unused, as in Diffusion Policy
+            x = up(res2(res1(torch.cat([x, skips.pop()], dim=1), g), g))
+        return self.final(x).transpose(1, 2)
+
+
+# ------------------------------------------------------------------------------------------------------ the fusion
+def _cnn(cin: int, in_size: int, grid: int, base: int, width: int) -> nn.Sequential:
+    """log2(in_size/grid) stride-2 3×3 convs, channels base, 2·base, ... capped at width, the last one width;
+    GELU between them, none after the last (the token MLP's LayerNorm normalises it)."""
+    n = max(1, int(math.log2(in_size // grid)))
+    chans = [cin] + [min(width, base * 2 ** i) for i in range(n - 1)] + [width]
+    stride = 2 if in_size > grid else 1
+    layers = []
+    for a, b in zip(chans[:-1], chans[1:]):
+        layers += [nn.Conv2d(a, b, 3, stride, 1), nn.GELU()]
+    return nn.Sequential(*layers[:-1])
+
+
+class _Block(nn.Module):
+    """Pre-norm transformer block on F.scaled_dot_product_attention."""
+
+    def __init__(self, width: int, heads: int, mlp_ratio: int):
+        super().__init__()
+        self.heads = heads
+        self.ln1, self.ln2 = nn.LayerNorm(width), nn.LayerNorm(width)
+        self.qkv, self.proj = nn.Linear(width, 3 * width), nn.Linear(width, width)
+        self.mlp = nn.Sequential(nn.Linear(width, mlp_ratio * width), nn.GELU(), nn.Linear(mlp_ratio * width, width))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, L, D = x.shape
+        q, k, v = self.qkv(self.ln1(x)).view(B, L, 3, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)
+        x = x + self.proj(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(B, L, D))
+        return x + self.mlp(self.ln2(x))
+
+
+def _resize(x: torch.Tensor, size: int) -> torch.Tensor:
+    if x.shape[-2:] == (size, size):
+        return x
+    # antialias: a downscale must average, not alias (a thin box edge would flicker in and out)
+    return F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+
+
+class DAP(nn.Module):
+    """The Diffusion Action Planner: fusion transformer -> s_t -> conditional 1D U-Net over action chunks."""
+
+    def __init__(self, cfg: PlannerConfig):
+        super().__init__()
+        self.cfg = cfg
+        w, g, V = cfg.width, cfg.grid, cfg.views
+        f = cfg.feat_dim
+        self.rgb_cnn = _cnn(3, cfg.image_size, g, cfg.rgb_base, f) if cfg.use_rgb else None
+        self.depth_cnn = _cnn(cfg.depth_channels, cfg.depth_size, g, 32, f) if cfg.use_depth else None
+        self.layout_cnn = _cnn(1, cfg.layout_size, g, 16, f) if cfg.use_layout else None
+        n_img = cfg.use_rgb + cfg.use_depth + cfg.use_layout
+        if n_img:
+            # one MLP shared by all views: a cell's features of all modalities, concatenated, -> one token
+            self.token_mlp = nn.Sequential(nn.LayerNorm(n_img * f), nn.Linear(n_img * f, w), nn.GELU(), nn.Linear(w, w))
+            self.spatial_pos = nn.Parameter(torch.randn(V * g * g, w) * 0.02)   # per (view, cell)
+        if cfg.use_tracks:
+            self.track_mlp = nn.Sequential(nn.Linear(2 * cfg.track_horizon, w), nn.GELU(), nn.Linear(w, w))
+            self.track_view = nn.Parameter(torch.randn(V, w) * 0.02)            # the start point carries position
+        self.cls = nn.Parameter(torch.randn(w) * 0.02)
+        self.type_emb = nn.Parameter(torch.randn(3, w) * 0.02)                  # cls, spatial, track
+        self.blocks = nn.ModuleList([_Block(w, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.layers)])
+        self.ln_f = nn.LayerNorm(w)
+        self.unet = ConditionalUnet1D(cfg.action_dim, self.s_dim, cfg.down_dims, cfg.kernel_size, cfg.step_embed_dim)
+        self.scheduler = NoiseScheduler(cfg.num_train_steps)
+        # min-max normaliser x_n = x·scale + offset (identity until set_normalizer); saved in the state_dict
+        self.register_buffer("action_scale", torch.ones(cfg.action_dim))
+        self.register_buffer("action_offset", torch.zeros(cfg.action_dim))
+        self.register_buffer("proprio_scale", torch.ones(cfg.proprio_dim))
+        self.register_buffer("proprio_offset", torch.zeros(cfg.proprio_dim))
+
+    @property
+    def s_dim(self) -> int:
+        return self.cfg.n_obs_steps * (self.cfg.width + self.cfg.proprio_dim)
+
+    # ---- normaliser
+    @torch.no_grad()
+    def set_normalizer(self, actions: torch.Tensor, proprio: torch.Tensor | None = None) -> None:
+        """Fit min-max -> [-1, 1] on all training actions (..., action_dim) and proprio (..., proprio_dim)."""
+        pairs = [("action", actions, self.cfg.action_dim)]
+        if self.cfg.proprio_dim:
+            if proprio is None:
+                raise ValueError(f"set_normalizer: proprio (N, {self.cfg.proprio_dim}) is required")
+            pairs.append(("proprio", proprio, self.cfg.proprio_dim))
+        for name, x, d in pairs:
+            if x.shape[-1] != d or not x.is_floating_point() or x.numel() == 0:
+                raise ValueError(f"set_normalizer: {name} expected (N, {d}) float, got {tuple(x.shape)} {x.dtype}")
+            x = x.reshape(-1, d).float()
+            lo, hi = x.min(0).values, x.max(0).values
+            span = hi - lo
+            const = span < 1e-4            # a constant dimension is only centred, not blown up
+            scale = torch.where(const, torch.ones_like(span), 2 / span.clamp(min=1e-4))
+            offset = torch.where(const, -lo, -1 - lo * scale)
+            getattr(self, f"{name}_scale").copy_(scale)
+            getattr(self, f"{name}_offset").copy_(offset)
+
+    def normalize_actions(self, a: torch.Tensor) -> torch.Tensor:
+        return a * self.action_scale + self.action_offset
+
+    def unnormalize_actions(self, a: torch.Tensor) -> torch.Tensor:
+        return (a - self.action_offset) / self.action_scale
+
+    # ---- input checks
+    def expected_shapes(self) -> dict:
+        """Per enabled modality, the dims after (B, To); a string is a free size."""
+        c = self.cfg
+        out = {}
+        if c.use_rgb:
+            out["rgb"] = (c.views, 3, "H", "W")
+        if c.use_depth:
+            out["depth"] = (c.views, c.depth_channels, "h", "w")
+        if c.use_layout:
+            out["layout"] = (c.views, 1, "h", "w")
+        if c.use_tracks:
+            out["tracks"] = (c.views, c.n_points, c.track_horizon, 2)
+        if c.proprio_dim:
+            out["proprio"] = (c.proprio_dim,)
+        return out
+
+    def check_obs(self, obs: dict, batched: bool = True) -> None:
+        """ValueError naming expected vs received shape; batched=False checks one env step (no B, To dims)."""
+        if not isinstance(obs, dict):
+            raise ValueError(f"obs must be a dict with keys {sorted(self.expected_shapes())}, got {type(obs).__name__}")
+        B = "B"
+        for key, dims in self.expected_shapes().items():
+            x = obs.get(key)
+            if batched and B == "B" and isinstance(x, torch.Tensor) and x.dim() > 0:
+                B = x.shape[0]   # the first modality fixes the batch size the others must share
+            want = ((B, self.cfg.n_obs_steps) if batched else ()) + dims
+            ok = (isinstance(x, torch.Tensor) and x.is_floating_point() and x.dim() == len(want)
+                  and all(isinstance(w, str) or w == s for w, s in zip(want, x.shape)))
+            if not ok:
+                got = f"{tuple(x.shape)} {x.dtype}" if isinstance(x, torch.Tensor) else \
+                    ("nothing" if x is None else type(x).__name__)
+                raise ValueError(f"obs[{key!r}]: expected shape ({', '.join(map(str, want))}) float, got {got}")
+
+    # ---- fusion
+    def encode(self, obs: dict) -> torch.Tensor:
+        """obs (see module docstring) -> s_t (B, To·(width + proprio_dim))."""
+        self.check_obs(obs)
+        c = self.cfg
+        To, w = c.n_obs_steps, c.width
+        B = obs[next(iter(self.expected_shapes()))].shape[0]
+        feats = []
+        for key, cnn, size in [("rgb", self.rgb_cnn, c.image_size), ("depth", self.depth_cnn, c.depth_size),
+                               ("layout", self.layout_cnn, c.layout_size)]:
+            if cnn is not None:
+                x = _resize(obs[key].flatten(0, 2).float(), size)
+                feats.append(cnn(x * 2 - 1 if key == "rgb" else x))   # images to [-1, 1] (Diffusion Policy)
+        tokens = []
+        if feats:
+            f = torch.cat(feats, dim=1).flatten(2).transpose(1, 2)               # (B·To·V, g², n·w)
+            f = self.token_mlp(f).reshape(B * To, -1, w)                          # (B·To, V·g², w)
+            tokens.append(f + self.spatial_pos + self.type_emb[1])
+        if c.use_tracks:
+            tr = self.track_mlp(obs["tracks"].float().flatten(-2) * 2 - 1)       # (B, To, V, N, w)
+            tokens.append((tr + self.track_view[:, None] + self.type_emb[2]).reshape(B * To, -1, w))
+        x = torch.cat([(self.cls + self.type_emb[0]).expand(B * To, 1, w), *tokens], dim=1)
+        for blk in self.blocks:
+            x = blk(x)
+        s = self.ln_f(x[:, 0]).reshape(B, To, w)
+        if c.proprio_dim:
+            s = torch.cat([s, obs["proprio"].float() * self.proprio_scale + self.proprio_offset], dim=-1)
+        return s.reshape(B, -1)
+
+    # ---- diffusion
+    def compute_loss(self, obs: dict, actions: torch.Tensor) -> torch.Tensor:
+        """Epsilon-prediction MSE on a normalised chunk; actions (B, H, action_dim) in real units."""
+        c = self.cfg
+        want = (c.horizon, c.action_dim)
+        if actions.dim() != 3 or tuple(actions.shape[1:]) != want or not actions.is_floating_point():
+            raise ValueError(f"actions: expected shape (B, {c.horizon}, {c.action_dim}) float, "
+                             f"got {tuple(actions.shape)} {actions.dtype}")
+        s = self.encode(obs)
+        if actions.shape[0] != s.shape[0]:
+            raise ValueError(f"actions: expected shape ({s.shape[0]}, {c.horizon}, {c.action_dim}), got {tuple(actions.shape)}")
+        x0 = self.normalize_actions(actions.float())
+        noise = torch.randn_like(x0)
+        t = torch.randint(0, c.num_train_steps, (x0.shape[0],), device=x0.device)
+        return F.mse_loss(self.unet(self.scheduler.add_noise(x0, noise, t), t, s), noise)
+
+    @torch.no_grad()
+    def predict_action(self, obs: dict, num_steps: int = 16, method: str = "ddim",
+                       generator: torch.Generator | None = None) -> torch.Tensor:
+        """Sample a chunk (B, H, action_dim) in real units."""
+        s = self.encode(obs)
+        c = self.cfg
+        x_T = torch.randn((s.shape[0], c.horizon, c.action_dim), generator=generator, device=s.device)
+        x0 = self.scheduler.sample(lambda x, t: self.unet(x, t, s), x_T, num_steps, method, generator)
+        return self.unnormalize_actions(x0)
+
+    # ---- saving: the config travels in the state_dict, so a foreign file is refused by name, not by a size error
+    def get_extra_state(self) -> dict:
+        return {"planner_config": self.cfg.arch()}
+
+    def set_extra_state(self, state) -> None:
+        pass   # checked in load_state_dict, before any tensor is touched
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        theirs = (state_dict.get("_extra_state") or {}).get("planner_config") if isinstance(state_dict, dict) else None
+        if theirs is None:
+            raise ValueError("not a planner.DAP state_dict (no '_extra_state' planner_config entry)")
+        mine = self.cfg.arch()
+        diff = [f"{k} {theirs.get(k)!r} (file) vs {v!r} (model)" for k, v in mine.items() if _norm(theirs.get(k)) != _norm(v)]
+        if diff:
+            raise ValueError("planner state_dict is from another config: " + "; ".join(diff))
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
+
+def _norm(v):
+    return list(v) if isinstance(v, (list, tuple)) else v
+
+
+# ------------------------------------------------------------------------------------------------------- training
+class EMA:
+    """Exponential moving average of the weights (Diffusion Policy's EMAModel): decay = 1 − (1 + step)^−power,
+    capped at max_decay, 0 for the first two updates. `ema.model` is the evaluation model."""
+
+    def __init__(self, model: nn.Module, power: float = 0.75, max_decay: float = 0.9999):
+        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+        self.power, self.max_decay, self.updates = power, max_decay, 0
+
+    def decay(self) -> float:
+        step = self.updates - 1
+        return 0.0 if step <= 0 else min(self.max_decay, 1 - (1 + step) ** -self.power)
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        d = self.decay()
+        for e, p in zip(self.model.parameters(), model.parameters()):
+            e.lerp_(p.detach(), 1 - d)
+        for e, b in zip(self.model.buffers(), model.buffers()):
+            e.copy_(b)
+        self.updates += 1
+
+
+def make_optimizer(model: DAP, total_steps: int) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
+    """AdamW (the config's lr, betas, weight decay) with linear warm-up then cosine decay to 0 over total_steps."""
+    c = model.cfg
+    opt = torch.optim.AdamW(model.parameters(), lr=c.lr, betas=c.betas, weight_decay=c.weight_decay)
+    warm = min(c.warmup, max(total_steps // 10, 1))   # a short run still gets most of its steps at a useful lr
+
+    def factor(step: int) -> float:
+        if step < warm:
+            return (step + 1) / warm
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total_steps - warm))))
+    return opt, torch.optim.lr_scheduler.LambdaLR(opt, factor)
+
+
+def train_step(model: DAP, ema: EMA | None, opt: torch.optim.Optimizer, sched, obs: dict, actions: torch.Tensor) -> float:
+    """One optimisation step; returns the loss."""
+    model.train()
+    loss = model.compute_loss(obs, actions)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    if sched is not None:
+        sched.step()
+    if ema is not None:
+        ema.update(model)
+    return loss.item()
+
+
+# --------------------------------------------------------------------------------------------------------- policy
+class Policy:
+    """Rollout wrapper (LeRobot's scheme): keeps the last To observations (the first one duplicated at reset) and
+    a queue of actions; when the queue is empty it samples a chunk and queues pred[To−1 : To−1+n_action_steps]."""
+
+    def __init__(self, model: DAP, num_steps: int = 16, method: str = "ddim", generator: torch.Generator | None = None):
+        self.model, self.num_steps, self.method, self.generator = model.eval(), num_steps, method, generator
+        self.reset()
+
+    def reset(self) -> None:
+        self.history = collections.deque(maxlen=self.model.cfg.n_obs_steps)
+        self.queue = collections.deque()
+
+    def act(self, obs_step: dict) -> torch.Tensor:
+        """obs_step: one env step's modalities without (B, To) dims, e.g. "rgb" (V, 3, H, W). Returns (action_dim,)."""
+        self.model.check_obs(obs_step, batched=False)
+        step = {k: obs_step[k] for k in self.model.expected_shapes()}
+        if not self.history:
+            self.history.extend([step] * self.model.cfg.n_obs_steps)
+        else:
+            self.history.append(step)
+        if not self.queue:
+            obs = {k: torch.stack([h[k] for h in self.history])[None] for k in step}
+            pred = self.model.predict_action(obs, self.num_steps, self.method, self.generator)[0]
+            To, n = self.model.cfg.n_obs_steps, self.model.cfg.n_action_steps
+            self.queue.extend(pred[To - 1: To - 1 + n])
+        return self.queue.popleft()
+
+
+# ---------------------------------------------------------------------------------------------------------- bench
+def synthetic_obs(cfg: PlannerConfig, batch: int, generator: torch.Generator | None = None) -> dict:
+    """Random inputs of the config's shapes (each image modality at the size the planner uses)."""
+    B, To, V = batch, cfg.n_obs_steps, cfg.views
+    r = lambda *s: torch.rand(s, generator=generator)   # noqa: E731
+    obs = {}
+    if cfg.use_rgb:
+        obs["rgb"] = r(B, To, V, 3, cfg.image_size, cfg.image_size)
+    if cfg.use_depth:
+        obs["depth"] = r(B, To, V, cfg.depth_channels, cfg.depth_size, cfg.depth_size)
+    if cfg.use_layout:
+        obs["layout"] = r(B, To, V, 1, cfg.layout_size, cfg.layout_size)
+    if cfg.use_tracks:
+        obs["tracks"] = r(B, To, V, cfg.n_points, cfg.track_horizon, 2)
+    if cfg.proprio_dim:
+        obs["proprio"] = r(B, To, cfg.proprio_dim)
+    return obs
+
+
+def bench(cfg: PlannerConfig, batch: int = 64, repeats: int = 5) -> dict:
+    """Parameters, training samples/s at `batch` (forward + backward + AdamW + EMA) and the latency of one chunk
+    (batch 1: fusion + DDIM-16, and fusion + DDPM-100), medians over `repeats`, at the current torch thread count."""
+    g = torch.Generator().manual_seed(0)
+    model = DAP(cfg)
+    ema = EMA(model, cfg.ema_power, cfg.ema_max)
+    opt, sched = make_optimizer(model, total_steps=1000)
+    obs, actions = synthetic_obs(cfg, batch, g), torch.rand(batch, cfg.horizon, cfg.action_dim, generator=g) * 2 - 1
+    times = []
+    for i in range(repeats + 1):   # the first step pays one-off allocation costs
+        t0 = time.perf_counter()
+        train_step(model, ema, opt, sched, obs, actions)
+        times.append(time.perf_counter() - t0)
+    one = synthetic_obs(cfg, 1, g)
+    chunk = {}
+    for key, steps, method in [("chunk_ms_ddim16", 16, "ddim"), ("chunk_ms_ddpm100", 100, "ddpm")]:
+        ms = []
+        for i in range(repeats + 1):
+            t0 = time.perf_counter()
+            model.predict_action(one, steps, method, g)
+            ms.append((time.perf_counter() - t0) * 1000)
+        chunk[key] = statistics.median(ms[1:])
+    return dict(params=sum(p.numel() for p in model.parameters()),
+                train_samples_per_s=batch / statistics.median(times[1:]), **chunk, threads=torch.get_num_threads())

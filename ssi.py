@@ -1,0 +1,1300 @@
+"""SSI-Policy — the one entry point: the Perception Composer, the training and evaluation loops, the CLI.
+
+Implements the whole method of "Learning Structured Scene Interfaces for Vision-Language Robotic Manipulation":
+the Perception Composer turns RGB + language into the Structured Scene Interface (SSI) — depth features (MDE,
+depth.py), a layout map from language-grounded boxes (LGOL, layout.py) and predicted point tracks (ICMP,
+motion.py) — and the Diffusion Action Planner (planner.py) maps SSI + RGB + proprio to an action chunk, rolled out
+in the MuJoCo tabletop of sim.py. This is the only module that imports the others.
+
+Sub-commands (``python ssi.py <cmd> --help`` for every flag):
+    collect   record scripted-expert demonstrations          python ssi.py collect --suite spatial --episodes 50
+    train     the main job: collect, depth, layout, motion, planner   python ssi.py train
+    eval      roll a trained run out on unseen seeds          python ssi.py eval --run runs/spatial-ssi-0
+    protocol  the paper's protocol: variants × seeds, train + eval, results/*.json
+    table     the results table from results/*.json           python ssi.py table
+    bench     speed of every module and one chunk end to end  python ssi.py bench
+    tracks    Lucas–Kanade point tracks for any video         python ssi.py tracks --video clip.mp4 --out t.pt
+
+Library use:
+    tokens, mask = text_features(["pick up the red cube and place it on the plate"])   # (1, L, 64), (1, L)
+"""
+import argparse
+import functools
+import hashlib
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+
+import torch
+
+import depth
+import layout
+import motion
+import planner
+import sim
+
+VARIANTS = ("ssi", "dp", "atm", "motion+depth", "motion+layout", "uniform", "ssi-only")
+# Which SSI signals (and RGB) the planner sees, per variant (paper Table I and the ablations).
+VARIANT_INPUTS = {
+    "ssi":           dict(use_rgb=True,  use_depth=True,  use_layout=True,  use_tracks=True),
+    "dp":            dict(use_rgb=True,  use_depth=False, use_layout=False, use_tracks=False),
+    "atm":           dict(use_rgb=True,  use_depth=False, use_layout=False, use_tracks=True),
+    "motion+depth":  dict(use_rgb=True,  use_depth=True,  use_layout=False, use_tracks=True),
+    "motion+layout": dict(use_rgb=True,  use_depth=False, use_layout=True,  use_tracks=True),
+    "uniform":       dict(use_rgb=True,  use_depth=True,  use_layout=True,  use_tracks=True),
+    "ssi-only":      dict(use_rgb=False, use_depth=True,  use_layout=True,  use_tracks=True),
+}
+PRESETS = ("cpu", "paper")
+# Demonstration seeds live in [0, EVAL_SEED_BASE); evaluation seeds start at EVAL_SEED_BASE, so no rollout ever
+# starts from a layout seen in training (LIBERO evaluates on fixed initial states disjoint from the demos).
+EVAL_SEED_BASE = 1_000_000_000
+DEMO_SEED_STRIDE = 10_000         # episodes per task and seed
+
+
+def demo_seed(task: int, i: int, seed: int = 0) -> int:
+    if not (0 <= i < DEMO_SEED_STRIDE and 0 <= task < 100 and 0 <= seed < 1000):
+        raise ValueError(f"episode {i}, task {task}, seed {seed}: valid are episode < {DEMO_SEED_STRIDE}, "
+                         f"task < 100, seed < 1000")
+    return (seed * 100 + task) * DEMO_SEED_STRIDE + i
+
+
+def eval_seed(task: int, i: int, seed: int = 0) -> int:
+    return EVAL_SEED_BASE + demo_seed(task, i, seed)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Language: a deterministic, parameter-free featuriser (no vocabulary file, no download, any word accepted).
+# Every module learns its own projection of these frozen tokens, as the paper's modules do of BERT's.
+
+TEXT_DIM = 64
+MAX_WORDS = 24
+
+
+@functools.lru_cache(maxsize=4096)
+def _word_vector(word: str, dim: int) -> torch.Tensor:
+    seed = int.from_bytes(hashlib.sha256(word.encode()).digest()[:8], "little") & (2 ** 63 - 1)
+    return torch.randn(dim, generator=torch.Generator().manual_seed(seed)) / math.sqrt(dim)
+
+
+def _positions(n: int, dim: int) -> torch.Tensor:
+    pos = torch.arange(n, dtype=torch.float32)[:, None]
+    freq = torch.exp(-math.log(100.0) * torch.arange(0, dim, 2, dtype=torch.float32) / dim)
+    pe = torch.zeros(n, dim)
+    pe[:, 0::2], pe[:, 1::2] = torch.sin(pos * freq), torch.cos(pos * freq)
+    return 0.1 * pe  # small: word identity must dominate, order only disambiguates ("cube on plate" vs "plate on cube")
+
+
+def text_features(texts: list[str], dim: int = TEXT_DIM, max_words: int = MAX_WORDS,
+                  backend: str = "hash") -> tuple[torch.Tensor, torch.Tensor]:
+    """Instructions or phrases → frozen tokens (B, L, dim) float32 and mask (B, L) bool (True = real token).
+
+    backend "hash": hashed word vectors + sinusoidal positions. backend "bert:<local path>": BERT's last hidden
+    states through transformers (optional), linearly folded to `dim` by a fixed random projection.
+    """
+    if not texts or any(not t.strip() for t in texts):
+        raise ValueError(f"text_features needs non-empty strings, got {texts!r}")
+    if backend.startswith("bert:"):
+        return _bert_features(texts, backend[5:], dim)
+    if backend != "hash":
+        raise ValueError(f"unknown text backend {backend!r}; valid: 'hash', 'bert:<local path>'")
+    words = [t.lower().replace(",", " ").replace(".", " ").split()[:max_words] for t in texts]
+    n = max(len(w) for w in words)
+    tokens, mask = torch.zeros(len(texts), n, dim), torch.zeros(len(texts), n, dtype=torch.bool)
+    pe = _positions(n, dim)
+    for b, ws in enumerate(words):
+        for i, w in enumerate(ws):
+            tokens[b, i] = _word_vector(w, dim) + pe[i]
+        mask[b, :len(ws)] = True
+    return tokens, mask
+
+
+def _bert_features(texts: list[str], path: str, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+    from transformers import AutoModel, AutoTokenizer  # optional: only for users who have a local BERT
+    tok, bert = AutoTokenizer.from_pretrained(path), AutoModel.from_pretrained(path).eval()
+    enc = tok(texts, padding=True, truncation=True, max_length=25, return_tensors="pt")
+    with torch.no_grad():
+        h = bert(**enc).last_hidden_state
+    proj = torch.randn(h.shape[-1], dim, generator=torch.Generator().manual_seed(0)) / math.sqrt(h.shape[-1])
+    return h @ proj, enc["attention_mask"].bool()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Files: every write goes to a temp name and is renamed, every read is weights_only (no code execution).
+
+def atomic_save(obj, path: str) -> None:
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def atomic_write_text(text: str, path: str) -> None:
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(f"{path}.tmp", "w") as f:
+        f.write(text)
+    os.replace(f"{path}.tmp", path)
+
+
+def load_file(path: str, what: str = "file"):
+    if not os.path.exists(path):
+        raise ValueError(f"{what} {path} does not exist")
+    try:
+        return torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as e:  # truncated, foreign, or a pickle that would need code execution
+        raise ValueError(f"{what} {path} cannot be read as a weights-only torch file "
+                         f"({type(e).__name__}: {str(e).splitlines()[0][:120]})") from None
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
+                             cwd=os.path.dirname(os.path.abspath(__file__)))
+        return out.stdout.strip() or "nogit"
+    except (OSError, subprocess.SubprocessError):
+        return "nogit"
+
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Demonstrations.
+
+def task_indices(suite: str, tasks: int | None) -> list[int]:
+    n = len(sim.SUITES[suite])
+    if tasks is not None and tasks > n:
+        raise ValueError(f"--tasks {tasks} is more than the {n} tasks of suite {suite!r}")
+    return list(range(tasks or n))
+
+
+def collect(suite: str, robot: str, tasks: list[int], episodes: int, out: str, labels: bool = False,
+            seed: int = 0, image_size: int = 128) -> tuple[int, int]:
+    """Records `episodes` expert rollouts per task into `out`, one file per successful one; returns (kept, tried).
+
+    Files already there are kept (an interrupted collection resumes), and count as kept.
+    """
+    from tqdm import tqdm
+    os.makedirs(out, exist_ok=True)
+    kept = tried = 0
+    bar = tqdm(total=len(tasks) * episodes, desc=f"collect {suite}/{robot}", unit="ep")
+    for k in tasks:
+        name = sim.SUITES[suite][k].name
+        env = None
+        for i in range(episodes):
+            s = demo_seed(k, i, seed)
+            path = os.path.join(out, f"{name}-{s}.pt")
+            tried += 1
+            if os.path.exists(path):
+                kept += 1
+            else:
+                env = env or sim.make_env(suite, k, robot=robot, image_size=image_size, seed=s)
+                ep = sim.record_episode(env, s, labels=labels)
+                if ep["success"]:
+                    atomic_save(ep, path)
+                    kept += 1
+            bar.update(1)
+            bar.set_postfix(kept=f"{kept}/{tried}")
+        if env is not None:
+            env.close()
+    bar.close()
+    return kept, tried
+
+
+def demo_files(folder: str, suite: str, tasks: list[int], per_task: int, skip: int = 0) -> list[tuple[str, int]]:
+    """(path, task) of kept demonstrations skip … skip+per_task−1 of each task, in seed order."""
+    out = []
+    for k in tasks:
+        name = sim.SUITES[suite][k].name
+        files = sorted((f for f in os.listdir(folder) if f.startswith(name + "-") and f.endswith(".pt")),
+                       key=lambda f: int(f[len(name) + 1:-3])) if os.path.isdir(folder) else []
+        if len(files) < skip + per_task:
+            raise ValueError(f"{folder} holds {len(files)} demonstrations of task {name!r}, {skip + per_task} "
+                             f"needed; run: python ssi.py collect --suite {suite} --labels --episodes {skip + per_task}")
+        out += [(os.path.join(folder, f), k) for f in files[skip:skip + per_task]]
+    return out
+
+
+def load_labelled(path: str) -> dict:
+    ep = load_file(path, "episode")
+    if "labels" not in ep:
+        raise ValueError(f"episode {path} has no privileged labels; perception training needs episodes recorded "
+                         f"with: python ssi.py collect --labels")
+    return ep
+
+
+def cmd_collect(a) -> int:
+    out = a.out or os.path.join("data", f"{a.suite}_{a.robot}")
+    kept, tried = collect(a.suite, a.robot, task_indices(a.suite, a.tasks), a.episodes, out, a.labels, a.seed,
+                          a.image_size)
+    size = sum(os.path.getsize(os.path.join(out, f)) for f in os.listdir(out) if f.endswith(".pt"))
+    print(f"{out}: {size / 2 ** 20:.1f} MiB")
+    print(f"expert success: {kept}/{tried}")
+    return 0
+
+
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The run's configuration. config.json holds this plus every module's config, the variant and the git commit.
+
+STAGES = ("all", "collect", "depth", "layout", "motion", "planner")
+
+
+@dataclass
+class TrainConfig:
+    suite: str = "spatial"
+    robot: str = "panda"
+    tasks: int | None = None        # first N tasks of the suite (None: all ten)
+    demos: int = 10                 # demonstrations per task for the planner (the paper's 10-demo setting)
+    perception_demos: int = 50      # labelled videos per task for depth / layout / motion (action-free; ATM: 45/50)
+    held_out: int = 5               # of those, per task, kept out of perception training for its figures
+    variant: str = "ssi"
+    preset: str = "cpu"
+    seed: int = 0
+    steps: int = 4000               # planner optimisation steps
+    batch: int = 64
+    depth_steps: int = 1500
+    layout_steps: int = 1500
+    motion_steps: int = 2000
+    perception_batch: int = 32
+    frame_stride: int = 4           # perception trains on every 4th frame: neighbours are near-duplicates
+    motion_stride: int = 2          # track windows start every 2nd frame
+    motion_size: int = 64           # motion training frames are kept at this size (the cpu model's input)
+    boxes_per_phrase: int = 4       # LGOL boxes kept per phrase (a suite has at most two identical objects)
+    shift: float = 4 / 128          # planner augmentation: ±4 px at 128², the same on RGB, D, B and T
+    ddim_steps: int = 16
+    checkpoint_every: int = 500
+    text_backend: str = "hash"
+
+
+def module_configs(tc: TrainConfig) -> dict:
+    paper = tc.preset == "paper"
+    dcfg = depth.DepthConfig.paper() if paper else depth.DepthConfig.cpu()
+    lcfg = layout.LayoutConfig.paper() if paper else layout.LayoutConfig.cpu()
+    mcfg = motion.MotionConfig.paper() if paper else motion.MotionConfig.cpu()
+    make = planner.PlannerConfig.paper if paper else planner.PlannerConfig.cpu
+    pcfg = make(proprio_dim=sim.PROPRIO_DIM, depth_channels=dcfg.feat_dim, **VARIANT_INPUTS[tc.variant])
+    return {"depth": dcfg, "layout": lcfg, "motion": mcfg, "planner": pcfg}
+
+
+def save_config(run: str, tc: TrainConfig, cfgs: dict) -> None:
+    doc = {"train": asdict(tc), **{k: asdict(v) for k, v in cfgs.items()}, "commit": git_commit()}
+    atomic_write_text(json.dumps(doc, indent=1) + "\n", os.path.join(run, "config.json"))
+
+
+def load_config(run: str) -> tuple[TrainConfig, dict]:
+    path = os.path.join(run, "config.json")
+    if not os.path.exists(path):
+        raise ValueError(f"run {run!r} has no config.json (not a run folder; train one with python ssi.py train)")
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+        tc = TrainConfig(**doc["train"])
+        return tc, {"depth": depth.DepthConfig(**doc["depth"]), "layout": layout.LayoutConfig(**doc["layout"]),
+                    "motion": motion.MotionConfig(**doc["motion"]), "planner": planner.PlannerConfig(**doc["planner"])}
+    except (KeyError, TypeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path} is not a config this version can read ({type(e).__name__}: {e})") from None
+
+
+def save_module(model: torch.nn.Module, cfg, path: str) -> None:
+    atomic_save({"config": asdict(cfg), "state_dict": model.state_dict()}, path)
+
+
+def load_module(cls, cfg, path: str) -> torch.nn.Module:
+    """Rebuilds `cls(cfg)` from a weights file, refusing a file whose stored config differs from the run's."""
+    blob = load_file(path, "weights")
+    if not isinstance(blob, dict) or "state_dict" not in blob or "config" not in blob:
+        raise ValueError(f"{path} is not an SSI-Policy weights file (no config/state_dict)")
+    mine = json.loads(json.dumps(asdict(cfg)))
+    if blob["config"] != mine and json.loads(json.dumps(blob["config"])) != mine:
+        diff = [k for k in mine if json.loads(json.dumps(blob["config"].get(k))) != mine[k]]
+        raise ValueError(f"{path} was trained with another {cls.__name__} config (differs in {diff})")
+    model = cls(cfg)
+    model.load_state_dict(blob["state_dict"])
+    return model.eval()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The Perception Composer: RGB + language → SSI = (D, B, T), every module frozen.
+
+def task_phrases(suite: str, task: int) -> list[str]:
+    """What LGOL is asked for: the task-relevant objects named in the instruction, and the manipulator."""
+    return list(dict.fromkeys(list(sim.SUITES[suite][task].objects) + ["gripper"]))
+
+
+class PerceptionComposer:
+    """Frozen MDE + LGOL + ICMP. __call__(frames (B,V,3,H,W) [0,1], instructions B, phrases B lists) → dict of
+    depth (B,V,C,h,w), boxes (B,V,P·K,4) px, scores (B,V,P·K), layout (B,V,1,H,W), tracks (B,V,N,H',2)."""
+
+    def __init__(self, depth_net, localiser, tracker, n_points: int, sampling: str = "hybrid",
+                 boxes_per_phrase: int = 4, text_backend: str = "hash"):
+        self.depth_net, self.localiser, self.tracker = depth_net.eval(), localiser.eval(), tracker.eval()
+        self.n_points, self.sampling, self.k = n_points, sampling, boxes_per_phrase
+        self.text = functools.lru_cache(maxsize=256)(lambda texts: text_features(list(texts), backend=text_backend))
+
+    def to(self, device):
+        for m in (self.depth_net, self.localiser, self.tracker):
+            m.to(device)
+        return self
+
+    @torch.no_grad()
+    def __call__(self, frames: torch.Tensor, instructions: list[str], phrases: list[list[str]],
+                 generator: torch.Generator | None = None, need_tracks: bool = True) -> dict:
+        if frames.ndim != 5 or frames.shape[2] != 3 or not frames.is_floating_point():
+            raise ValueError(f"frames: expected (B, V, 3, H, W) float in [0, 1], got {tuple(frames.shape)} "
+                             f"{frames.dtype}")
+        B, V, _, H, W = frames.shape
+        dev = frames.device
+        flat = frames.flatten(0, 1)
+        feats, _ = self.depth_net(frames)
+        P = max(len(p) for p in phrases)
+        rows = [tuple(p) + (p[-1],) * (P - len(p)) for p in phrases]   # pad by repeating: boxes are max-merged
+        tok, msk = self.text(tuple(s for r in rows for s in r))
+        tok = tok.view(B, P, *tok.shape[1:]).to(dev).repeat_interleave(V, 0)
+        msk = msk.view(B, P, -1).to(dev).repeat_interleave(V, 0)
+        boxes, scores = self.localiser.detect(flat, tok, msk, max_boxes=self.k)     # (B·V, P, K, 4), (B·V, P, K)
+        boxes, scores = boxes.reshape(B, V, P * self.k, 4), scores.reshape(B, V, P * self.k)
+        lmap = layout.layout_map(boxes, scores, H, W)
+        out = {"depth": feats, "boxes": boxes, "scores": scores, "layout": lmap}
+        if need_tracks:
+            pts = motion.sample_points(lmap.flatten(0, 1), self.n_points, self.sampling, generator=generator)
+            itok, imsk = self.text(tuple(instructions))
+            tr = self.tracker.predict(flat, itok.to(dev).repeat_interleave(V, 0), imsk.to(dev).repeat_interleave(V, 0),
+                                      lmap.flatten(0, 1), pts)
+            out["tracks"] = tr.reshape(B, V, *tr.shape[1:])
+        return out
+
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Logging: log.jsonl (one JSON object a line) and a loss-curve PNG drawn with OpenCV.
+
+class RunLog:
+    def __init__(self, path: str):
+        self.path = path
+
+    def write(self, **row) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"time": round(time.time(), 2), **row}) + "\n")
+
+    def rows(self) -> list[dict]:
+        if not os.path.exists(self.path):
+            return []
+        with open(self.path) as f:
+            return [json.loads(line) for line in f if line.strip()]
+
+
+def plot_losses(log: RunLog, path: str) -> None:
+    import cv2
+    curves: dict[str, list[tuple[int, float]]] = {}
+    for r in log.rows():
+        if "loss" in r and "stage" in r:
+            curves.setdefault(r["stage"], []).append((r["step"], r["loss"]))
+    if not curves:
+        return
+    pw, ph = 320, 200
+    img = torch.full((ph * len(curves), pw, 3), 255, dtype=torch.uint8).numpy()
+    for k, (stage, pts) in enumerate(curves.items()):
+        steps = torch.tensor([p[0] for p in pts], dtype=torch.float32)
+        ys = torch.tensor([p[1] for p in pts], dtype=torch.float32).clamp_min(1e-8).log10()
+        x = 30 + (steps - steps.min()) / (steps.max() - steps.min()).clamp_min(1) * (pw - 40)
+        y = ph * k + 20 + (ys.max() - ys) / (ys.max() - ys.min()).clamp_min(1e-6) * (ph - 40)
+        line = torch.stack([x, y], 1).round().int().numpy().reshape(-1, 1, 2)
+        cv2.polylines(img, [line], False, (40, 90, 200), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{stage}: log10 loss {ys.max():.2f} .. {ys.min():.2f}", (30, ph * k + 14),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".png", img)
+    with open(f"{path}.tmp", "wb") as f:
+        f.write(buf.tobytes())
+    os.replace(f"{path}.tmp", path)
+
+
+def fit(stage: str, opt: torch.optim.Optimizer, steps: int, step_fn, log: RunLog) -> float:
+    """The one loop of the perception stages: step_fn(i) runs module.train_step on a fresh batch; cosine lr."""
+    from tqdm import tqdm
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    bar, loss, avg = tqdm(range(steps), desc=stage), 0.0, None
+    for i in bar:
+        loss = step_fn(i)
+        sched.step()
+        avg = loss if avg is None else 0.98 * avg + 0.02 * loss
+        if i % 50 == 0 or i == steps - 1:
+            log.write(stage=stage, step=i, loss=avg)
+            bar.set_postfix(loss=f"{avg:.4f}")
+    return avg
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# MDE and LGOL training data: every `stride`-th frame of the labelled videos, one row per (frame, view).
+
+def frame_set(files: list[tuple[str, int]], stride: int) -> dict:
+    rgb, dep, boxes, valid, names = [], [], [], [], []
+    for path, _ in files:
+        ep = load_labelled(path)
+        ts = torch.arange(0, len(ep["rgb"]), stride)
+        rgb.append(sim.decode_rgb(ep)[ts].flatten(0, 1))                    # (t·V, H, W, 3) uint8
+        dep.append(sim.decode_depth(ep)[ts].flatten(0, 1).half())          # (t·V, H, W) metres
+        lab = ep["labels"]
+        boxes.append(lab["boxes"][ts].flatten(0, 1))
+        valid.append(lab["box_valid"][ts].flatten(0, 1))
+        names += [lab["box_names"]] * len(boxes[-1])
+    return {"rgb": torch.cat(rgb), "depth": torch.cat(dep), "boxes": boxes, "valid": valid, "names": names}
+
+
+def _float_frames(rgb: torch.Tensor, device) -> torch.Tensor:
+    """(..., H, W, 3) uint8 → (..., 3, H, W) float in [0, 1]."""
+    return rgb.to(device).movedim(-1, -3).float().div_(255)
+
+
+def train_depth(tc: TrainConfig, cfg, train: dict, test: dict, device, log: RunLog):
+    model = depth.DepthNet(cfg).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    g = torch.Generator().manual_seed(tc.seed)
+
+    def step(i):
+        idx = torch.randint(len(train["rgb"]), (tc.perception_batch,), generator=g)
+        return depth.train_step(model, opt, _float_frames(train["rgb"][idx], device), train["depth"][idx].float().to(device))
+    fit("depth", opt, tc.depth_steps, step, log)
+    model.eval()
+    with torch.no_grad():
+        rel = torch.cat([model(_float_frames(test["rgb"][i:i + 64], device))[1][:, 0].cpu()
+                         for i in range(0, len(test["rgb"]), 64)])
+    d = test["depth"].float()
+    m = depth.depth_metrics(rel, d, d > 0)
+    base = depth.baseline_metrics(d[:, None], (d > 0)[:, None], train["depth"][:, None].float(),
+                                  (train["depth"] > 0)[:, None])
+    return model, {"model": m, **base}
+
+
+def phrase_rows(fs: dict) -> dict:
+    """LGOL rows: one per (frame, distinct phrase) with all boxes of that phrase; a phrase absent from a view is a
+    negative row (the localiser must then say nothing)."""
+    vocab: dict[str, int] = {}
+    frame, phrase, boxes, valid = [], [], [], []
+    n = 0
+    for b, v in zip(fs["boxes"], fs["valid"]):
+        names = fs["names"][n]
+        ps, gb, gv = layout.group_boxes(b, v, names)                      # (t, P, M, 4), (t, P, M)
+        t, P, M = gv.shape
+        for p_i, p in enumerate(ps):
+            frame.append(torch.arange(n, n + t))
+            phrase.append(torch.full((t,), vocab.setdefault(p, len(vocab))))
+            boxes.append(_pad_instances(gb[:, p_i], 4))
+            valid.append(_pad_instances(gv[:, p_i], 4))
+        n += t
+    return {"frame": torch.cat(frame), "phrase": torch.cat(phrase), "boxes": torch.cat(boxes),
+            "valid": torch.cat(valid), "vocab": list(vocab)}
+
+
+def _pad_instances(x: torch.Tensor, m: int) -> torch.Tensor:
+    """Pads dim 1 (instances of a phrase) to m with zeros / False."""
+    return torch.cat([x, x.new_zeros(x.shape[0], m - x.shape[1], *x.shape[2:])], 1)
+
+
+def train_layout(tc: TrainConfig, cfg, train: dict, test: dict, device, log: RunLog):
+    model = layout.Localiser(cfg).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4)
+    rows = phrase_rows(train)
+    tok, msk = text_features(rows["vocab"], backend=tc.text_backend)
+    g = torch.Generator().manual_seed(tc.seed + 1)
+
+    def step(i):
+        r = torch.randint(len(rows["frame"]), (tc.perception_batch,), generator=g)
+        p = rows["phrase"][r]
+        return layout.train_step(model, opt, _float_frames(train["rgb"][rows["frame"][r]], device), tok[p].to(device),
+                                 msk[p].to(device), rows["boxes"][r].to(device), rows["valid"][r].to(device))
+    fit("layout", opt, tc.layout_steps, step, log)
+    return model.eval(), layout_figures(model, test, tc, device)
+
+
+@torch.no_grad()
+def layout_figures(model, test: dict, tc: TrainConfig, device) -> dict:
+    """Recall / precision at IoU ≥ 0.5, threshold 0.35: the gripper apart from the named objects."""
+    rows = phrase_rows(test)
+    tok, msk = text_features(rows["vocab"], backend=tc.text_backend)
+    pb, ps = [], []
+    for i in range(0, len(rows["frame"]), 128):
+        r = slice(i, i + 128)
+        p = rows["phrase"][r]
+        b, s = model.detect(_float_frames(test["rgb"][rows["frame"][r]], device), tok[p].to(device),
+                            msk[p].to(device), max_boxes=tc.boxes_per_phrase)
+        pb.append(b.cpu())
+        ps.append(s.cpu())
+    pb, ps = torch.cat(pb), torch.cat(ps)
+    grip = rows["phrase"] == rows["vocab"].index("gripper") if "gripper" in rows["vocab"] else \
+        torch.zeros_like(rows["phrase"], dtype=torch.bool)
+    out = {}
+    for name, sel in (("objects", ~grip), ("gripper", grip)):
+        if bool(sel.any()):
+            out[name] = layout.box_metrics(pb[sel], ps[sel], rows["boxes"][sel], rows["valid"][sel])
+    return out
+
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# ICMP training data: windows of exact tracks from the labelled videos; frames, instruction and tracks only —
+# the actions are never read, so any embodiment's (or a human's) video can train it.
+
+def gt_layout(ep: dict, ts: torch.Tensor) -> torch.Tensor:
+    """The layout map the simulator's boxes give for the task's phrases: (t, V, 1, H, W)."""
+    lab = ep["labels"]
+    keep = torch.tensor([n in set(ep["objects"]) | {"gripper"} for n in lab["box_names"]])
+    H = W = ep["image_size"]
+    score = (lab["box_valid"][ts] & keep).float()
+    return layout.layout_map(lab["boxes"][ts], score, H, W)
+
+
+def track_windows(files: list[tuple[str, int]], tc: TrainConfig, n_query: int = 64) -> dict:
+    """Per (episode, t0, view): the frame (at motion_size), its task layout map, n_query exact tracks (H'=16) and
+    their visibility. Queries are drawn by hybrid sampling on the task layout, as the policy will query them."""
+    from tqdm import tqdm
+    import torch.nn.functional as F
+    g = torch.Generator().manual_seed(tc.seed + 2)
+    S, instr = tc.motion_size, {}
+    out = {k: [] for k in ("frames", "layout", "tracks", "vis", "text")}
+    for path, _ in tqdm(files, desc="exact tracks", unit="ep"):
+        ep = load_labelled(path)
+        rgb = sim.decode_rgb(ep)
+        T, V, H, W, _ = rgb.shape
+        ts = torch.arange(0, T, tc.motion_stride)
+        lm = gt_layout(ep, ts)                                              # (t, V, 1, H, W)
+        pts = motion.sample_points(lm.flatten(0, 1), n_query, "hybrid", generator=g).view(len(ts), V, n_query, 2)
+        size = torch.tensor([W, H], dtype=torch.float32)
+        for i, t0 in enumerate(ts.tolist()):
+            for v in range(V):
+                tr, vis = sim.episode_tracks(ep, t0, v, pts[i, v] * size, 16)
+                out["tracks"].append((tr / size).transpose(0, 1).half())     # (N, 16, 2) normalised
+                out["vis"].append(vis.transpose(0, 1))
+        out["frames"].append(F.interpolate(_float_frames(rgb[ts], "cpu").flatten(0, 1), size=(S, S), mode="bilinear",
+                                           antialias=True).mul(255).round().to(torch.uint8))
+        out["layout"].append(F.interpolate(lm.flatten(0, 1), size=(S, S), mode="area").half())
+        out["text"].append(torch.full((len(ts) * V,), instr.setdefault(ep["instruction"], len(instr))))
+    res = {k: torch.cat(v) if k in ("frames", "layout", "text") else torch.stack(v) for k, v in out.items()}
+    res["instructions"] = list(instr)
+    return res
+
+
+def _motion_batch(w: dict, r: torch.Tensor, tok, msk, device, text_index=None) -> dict:
+    t = w["text"][r] if text_index is None else text_index
+    return {"frames": w["frames"][r].float().div(255).to(device), "layout": w["layout"][r].float().to(device),
+            "text": tok[t].to(device), "text_mask": msk[t].to(device),
+            "tracks": w["tracks"][r].float().to(device), "vis": w["vis"][r].to(device)}
+
+
+def train_motion(tc: TrainConfig, cfg, train: dict, test: dict, device, log: RunLog):
+    model = motion.TrackTransformer(cfg).to(device)
+    opt = motion.make_optimizer(model)
+    tok, msk = text_features(train["instructions"], backend=tc.text_backend)
+    g = torch.Generator().manual_seed(tc.seed + 3)
+
+    def step(i):
+        r = torch.randint(len(train["frames"]), (tc.perception_batch,), generator=g)
+        return motion.train_step(model, opt, _motion_batch(train, r, tok, msk, device), generator=g)
+    fit("motion", opt, tc.motion_steps, step, log)
+    return model.eval(), motion_figures(model, test, tc, device)
+
+
+@torch.no_grad()
+def motion_figures(model, test: dict, tc: TrainConfig, device) -> dict:
+    """ADE / FDE in px (at 128²) of ICMP against 'points stay still', and with another task's instruction."""
+    tok, msk = text_features(test["instructions"], backend=tc.text_backend)
+    n_instr = len(test["instructions"])
+    size = (128, 128)
+    preds = {"true": [], "wrong": []}
+    for i in range(0, len(test["frames"]), 128):
+        r = torch.arange(i, min(i + 128, len(test["frames"])))
+        for key, shift in (("true", 0), ("wrong", 1)):
+            b = _motion_batch(test, r, tok, msk, device, (test["text"][r] + shift) % n_instr)
+            preds[key].append(model.predict(b["frames"], b["text"], b["text_mask"], b["layout"],
+                                            b["tracks"][:, :, 0]).cpu())
+    gt, vis = test["tracks"].float(), test["vis"]
+    out = {}
+    for key, p in (("icmp", preds["true"]), ("icmp_wrong_instruction", preds["wrong"])):
+        if key == "icmp_wrong_instruction" and n_instr < 2:
+            continue
+        ade, fde = motion.ade_fde(torch.cat(p), gt, vis, size)
+        out[key] = {"ade_px": ade, "fde_px": fde}
+    ade, fde = motion.ade_fde(motion.still_tracks(gt), gt, vis, size)
+    out["still"] = {"ade_px": ade, "fde_px": fde}
+    return out
+
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The SSI cache: perception runs once per demonstration frame, not once per planner epoch. Layout is cached as
+# boxes (not maps) so the paper's box augmentations can act on it per batch; RGB at the planner's input size.
+
+@torch.no_grad()
+def build_ssi_cache(composer: PerceptionComposer, files: list[tuple[str, int]], suite: str, pcfg, device,
+                    seed: int) -> dict:
+    from tqdm import tqdm
+    import torch.nn.functional as F
+    g = torch.Generator().manual_seed(seed + 4)
+    parts = {k: [] for k in ("rgb", "depth", "boxes", "scores", "tracks", "proprio", "actions")}
+    lengths = []
+    for path, task in tqdm(files, desc="SSI cache", unit="ep"):
+        ep = load_file(path, "episode")
+        rgb = sim.decode_rgb(ep)
+        phrases = task_phrases(suite, task)
+        for i in range(0, len(rgb), 32):
+            x = _float_frames(rgb[i:i + 32], device)                        # (b, V, 3, H, W)
+            b = len(x)
+            out = composer(x, [ep["instruction"]] * b, [phrases] * b, generator=g)
+            small = F.interpolate(x.flatten(0, 1), size=(pcfg.image_size,) * 2, mode="bilinear", antialias=True)
+            parts["rgb"].append(small.mul(255).round().to(torch.uint8).view(b, *x.shape[1:3], *small.shape[-2:]).cpu())
+            parts["depth"].append(out["depth"].half().cpu())
+            parts["boxes"].append(out["boxes"].cpu())
+            parts["scores"].append(out["scores"].cpu())
+            parts["tracks"].append(out["tracks"].half().cpu())
+        parts["proprio"].append(ep["proprio"])
+        parts["actions"].append(ep["actions"])
+        lengths.append(len(rgb))
+    k = max(b.shape[2] for b in parts["boxes"])                             # tasks name different numbers of objects
+    parts["boxes"] = [torch.cat([b, b.new_zeros(*b.shape[:2], k - b.shape[2], 4)], 2) for b in parts["boxes"]]
+    parts["scores"] = [torch.cat([s, s.new_zeros(*s.shape[:2], k - s.shape[2])], 2) for s in parts["scores"]]
+    cache = {key: torch.cat(v) for key, v in parts.items()}
+    cache["length"] = torch.tensor(lengths)
+    cache["start"] = torch.cumsum(cache["length"], 0) - cache["length"]
+    cache["image_size"] = ep["image_size"]
+    return cache
+
+
+def shift_images(x: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """Translates images (N, C, H, W) by shift (N, 2) in normalised units (content moves by shift·(W, H)),
+    replicating the border — the same operation for RGB, depth features and (through its boxes) the layout."""
+    import torch.nn.functional as F
+    theta = torch.zeros(len(x), 2, 3, device=x.device)
+    theta[:, 0, 0] = theta[:, 1, 1] = 1
+    theta[:, :, 2] = -2 * shift.to(x.device)
+    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
+    return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+
+
+def planner_obs(rgb, dep, boxes, scores, tracks, proprio, pcfg, image_size: int) -> dict:
+    """Cached SSI pieces (…, V, …) with any leading dims → the planner's obs dict; the layout map is painted from
+    the boxes at 4× the planner's layout resolution and area-pooled (a box's coverage, not its pixel centres)."""
+    import torch.nn.functional as F
+    obs = {}
+    if pcfg.use_rgb:
+        obs["rgb"] = rgb.float() / 255 if rgb.dtype == torch.uint8 else rgb.float()
+    if pcfg.use_depth:
+        obs["depth"] = dep.float()
+    if pcfg.use_layout:
+        S = 4 * pcfg.layout_size
+        lm = layout.layout_map(boxes * (S / image_size), scores, S, S)
+        obs["layout"] = F.avg_pool2d(lm.flatten(0, -4), 4).view(*lm.shape[:-2], pcfg.layout_size, pcfg.layout_size)
+    if pcfg.use_tracks:
+        obs["tracks"] = tracks.float()
+    obs["proprio"] = proprio.float()
+    return obs
+
+
+def planner_batch(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig, g: torch.Generator, device,
+                  augment: bool = True) -> tuple[dict, torch.Tensor]:
+    """Samples at global step indices idx (B,): To observation steps ending at t, and the chunk of H actions starting
+    at t − To + 1 (Diffusion Policy's alignment; executed are pred[To−1 : To−1+n]). Indices are clamped inside the
+    episode; past its end the arm holds still (zero motion, the last gripper command)."""
+    To, H = pcfg.n_obs_steps, pcfg.horizon
+    ep = torch.searchsorted(cache["start"], idx, right=True) - 1
+    start, length = cache["start"][ep], cache["length"][ep]
+    t = idx - start
+    o = start[:, None] + (t[:, None] + torch.arange(-(To - 1), 1)).clamp(min=0)
+    raw = t[:, None] - (To - 1) + torch.arange(H)
+    a = cache["actions"][start[:, None] + raw.clamp(0, None).minimum(length[:, None] - 1)].clone()
+    past = raw >= length[:, None]
+    a[..., :6] = a[..., :6].masked_fill(past[..., None], 0.0)
+    rgb, dep = cache["rgb"][o], cache["depth"][o]
+    boxes, scores, tracks = cache["boxes"][o].clone(), cache["scores"][o].clone(), cache["tracks"][o].float()
+    rgb = rgb.float() / 255
+    if augment:
+        B, V = len(idx), cache["rgb"].shape[1]
+        shift = (torch.rand(B, 1, V, 2, generator=g) * 2 - 1) * tc.shift           # one shift per sample and view
+        per = shift.expand(B, To, V, 2).reshape(-1, 2)
+        rgb = shift_images(rgb.flatten(0, 2), per).view_as(rgb)
+        dep = shift_images(dep.flatten(0, 2).float(), per).view(dep.shape)
+        S = cache["image_size"]
+        boxes = (boxes + (shift * S).repeat(1, 1, 1, 2)[:, :, :, None, :]).clamp(0, S)
+        boxes, scores = layout.augment_boxes(boxes, scores, S, S, generator=g)
+        tracks = tracks + shift[:, :, :, None, None]
+        gain = 1 + (torch.rand(B, 1, V, 1, 1, 1, generator=g) * 2 - 1) * 0.2        # brightness jitter
+        rgb = (rgb * gain).clamp(0, 1)
+    obs = planner_obs(rgb, dep, boxes, scores, tracks, cache["proprio"][o], pcfg, cache["image_size"])
+    return {k: v.to(device) for k, v in obs.items()}, a.to(device)
+
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# DAP training: EMA weights for evaluation, atomic checkpoints every `checkpoint_every` steps (and at the end),
+# `--resume` continues from the last one. Under torchrun the planner trains with DistributedDataParallel.
+
+def distributed() -> tuple[int, int]:
+    """(rank, world size); initialises the process group under torchrun (NCCL on GPUs, gloo on CPU)."""
+    import torch.distributed as dist
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() and os.environ.get("SSI_DEVICE", "") != "cpu"
+                                else "gloo")
+    return (dist.get_rank() if world > 1 else 0), world
+
+
+def barrier() -> None:
+    import torch.distributed as dist
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+
+
+def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: RunLog, resume: bool):
+    from tqdm import tqdm
+    from torch.nn.parallel import DistributedDataParallel
+    rank, world = distributed()
+    torch.manual_seed(tc.seed)                       # identical initial weights on every rank
+    model = planner.DAP(pcfg).to(device)
+    model.set_normalizer(cache["actions"], cache["proprio"])
+    ema = planner.EMA(model, pcfg.ema_power, pcfg.ema_max)
+    opt, sched = planner.make_optimizer(model, tc.steps)
+    g = torch.Generator().manual_seed(tc.seed * 7919 + rank)
+    ckpt, start = os.path.join(run, "checkpoint.pt"), 0
+    if resume and os.path.exists(ckpt):
+        st = load_file(ckpt, "checkpoint")
+        model.load_state_dict(st["model"])
+        ema.model.load_state_dict(st["ema"])
+        ema.updates, start = st["ema_updates"], st["step"]
+        opt.load_state_dict(st["opt"])
+        sched.load_state_dict(st["sched"])
+        if rank == 0:
+            g.set_state(st["rng"])
+        else:
+            g.manual_seed(tc.seed * 7919 + rank + 104729 * start)
+    net = DistributedDataParallel(model) if world > 1 else model
+    n = len(cache["actions"])
+    bar = tqdm(range(start, tc.steps), desc="planner", initial=start, total=tc.steps, disable=rank > 0)
+    avg = None
+
+    def save(step):
+        if rank == 0:
+            atomic_save({"model": model.state_dict(), "ema": ema.model.state_dict(), "ema_updates": ema.updates,
+                         "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step, "rng": g.get_state()},
+                        ckpt)
+            atomic_save(ema.model.state_dict(), os.path.join(run, "planner.pt"))
+    for step in bar:
+        obs, actions = planner_batch(cache, torch.randint(n, (max(1, tc.batch // world),), generator=g), pcfg, tc,
+                                     g, device)
+        loss = planner.train_step(net, ema, opt, sched, obs, actions)
+        avg = loss if avg is None else 0.98 * avg + 0.02 * loss
+        if rank == 0 and (step % 50 == 0 or step == tc.steps - 1):
+            log.write(stage="planner", step=step, loss=avg, lr=sched.get_last_lr()[0])
+            bar.set_postfix(loss=f"{avg:.4f}")
+        if (step + 1) % tc.checkpoint_every == 0:
+            save(step + 1)
+    save(tc.steps)
+    barrier()
+    return ema.model
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# `train`: collect → depth → layout → motion → planner. Perception is trained once per suite, robot, preset and
+# task set (it never sees actions, so every planner variant and seed shares it) under runs/_perception/, and
+# copied into each run folder.
+
+PERCEPTION_FIELDS = ("suite", "robot", "preset", "perception_demos", "depth_steps", "layout_steps", "motion_steps",
+                     "perception_batch", "frame_stride", "motion_stride", "motion_size", "text_backend")
+
+
+def perception_dir(tc: TrainConfig, n_tasks: int) -> str:
+    """One folder per perception setting: what it was trained from and how (a hash of those fields)."""
+    key = json.dumps([getattr(tc, f) for f in PERCEPTION_FIELDS] + [n_tasks])
+    return os.path.join("runs", "_perception", f"{tc.suite}-{tc.robot}-{hashlib.sha1(key.encode()).hexdigest()[:10]}")
+
+
+def held_out(tc: TrainConfig) -> int:
+    return max(1, tc.perception_demos // 10) if tc.perception_demos > 1 else 0
+
+
+def run_perception_stage(stage: str, tc: TrainConfig, cfgs: dict, data: str, tasks: list[int], device) -> None:
+    pdir = perception_dir(tc, len(tasks))
+    path = os.path.join(pdir, f"{stage}.pt")
+    if os.path.exists(path):
+        print(f"{stage}: reusing {path}")
+        return
+    os.makedirs(pdir, exist_ok=True)
+    log = RunLog(os.path.join(pdir, "log.jsonl"))
+    n_test = held_out(tc)
+    train_files = demo_files(data, tc.suite, tasks, tc.perception_demos - n_test)
+    test_files = demo_files(data, tc.suite, tasks, n_test, skip=tc.perception_demos - n_test) if n_test else \
+        train_files
+    t0 = time.time()
+    if stage in ("depth", "layout"):
+        train, test = frame_set(train_files, tc.frame_stride), frame_set(test_files, tc.frame_stride)
+        fn = train_depth if stage == "depth" else train_layout
+        model, figures = fn(tc, cfgs[stage], train, test, device, log)
+    else:
+        train, test = track_windows(train_files, tc), track_windows(test_files, tc)
+        model, figures = train_motion(tc, cfgs["motion"], train, test, device, log)
+    figures["train_s"] = round(time.time() - t0, 1)
+    print(f"{stage}: {json.dumps(figures)}")
+    log.write(stage=stage, figures=figures)
+    save_module(model.cpu(), cfgs[stage], path)
+
+
+def load_perception(run: str, cfgs: dict, tc: TrainConfig, sampling: str, device) -> PerceptionComposer:
+    nets = [load_module(cls, cfgs[name], os.path.join(run, f"{name}.pt"))
+            for name, cls in (("depth", depth.DepthNet), ("layout", layout.Localiser), ("motion", motion.TrackTransformer))]
+    return PerceptionComposer(*nets, n_points=cfgs["planner"].n_points, sampling=sampling,
+                              boxes_per_phrase=tc.boxes_per_phrase, text_backend=tc.text_backend).to(device)
+
+
+def cmd_train(a) -> int:
+    import shutil
+    run = a.out or os.path.join("runs", f"{a.suite}-{a.variant}-{a.seed}")
+    if a.resume:
+        tc, cfgs = load_config(run)
+        tc.steps = a.steps or tc.steps
+    else:
+        if os.path.exists(os.path.join(run, "config.json")) and a.stage in ("all", "planner"):
+            raise ValueError(f"run folder {run} exists: pass --resume to continue it, or --out for a new run")
+        tc = TrainConfig(suite=a.suite, robot=a.robot, tasks=a.tasks, demos=a.demos, variant=a.variant,
+                         preset=a.preset, seed=a.seed)
+        for field in ("steps", "batch", "perception_demos"):
+            if getattr(a, field):
+                setattr(tc, field, getattr(a, field))
+        if a.perception_steps:
+            tc.depth_steps = tc.layout_steps = tc.motion_steps = a.perception_steps
+        cfgs = module_configs(tc)
+    device = torch.device(a.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device is available here; valid: cpu")
+    rank, world = distributed()
+    tasks = task_indices(tc.suite, tc.tasks)
+    data = os.path.join(a.data, f"{tc.suite}_{tc.robot}")
+    stages = ["collect", "depth", "layout", "motion", "planner"] if a.stage == "all" else [a.stage]
+    t_start = time.time()
+    if rank == 0:
+        os.makedirs(run, exist_ok=True)
+        save_config(run, tc, cfgs)
+        for stage in stages:
+            if stage == "collect":
+                kept, tried = collect(tc.suite, tc.robot, tasks, max(tc.perception_demos, tc.demos), data,
+                                      labels=True)
+                print(f"expert success: {kept}/{tried}")
+            elif stage in ("depth", "layout", "motion"):
+                run_perception_stage(stage, tc, cfgs, data, tasks, device)
+        if "planner" in stages:
+            for name in ("depth", "layout", "motion"):
+                src = os.path.join(perception_dir(tc, len(tasks)), f"{name}.pt")
+                if not os.path.exists(src):
+                    raise ValueError(f"{src} is missing: train it first with --stage {name}")
+                shutil.copyfile(src, os.path.join(run, f"{name}.pt.tmp"))
+                os.replace(os.path.join(run, f"{name}.pt.tmp"), os.path.join(run, f"{name}.pt"))
+    barrier()
+    if "planner" in stages:
+        pcfg = cfgs["planner"]
+        cache_path = os.path.join(perception_dir(tc, len(tasks)),
+                                  f"ssi-{sampling_of(tc.variant)}-d{tc.demos}-s{tc.seed}-{pcfg.image_size}.pt")
+        if rank == 0 and not os.path.exists(cache_path):
+            composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device)
+            atomic_save(build_ssi_cache(composer, demo_files(data, tc.suite, tasks, tc.demos), tc.suite, pcfg,
+                                        device, tc.seed), cache_path)
+        barrier()
+        cache = load_file(cache_path, "SSI cache")
+        log = RunLog(os.path.join(run, "log.jsonl"))
+        train_planner(tc, pcfg, cache, run, device, log, a.resume)
+        if rank == 0:
+            plot_losses(log, os.path.join(run, "loss.png"))
+            log.write(stage="train", wall_s=round(time.time() - t_start, 1))
+            print(f"trained {run} in {time.time() - t_start:.0f} s; evaluate with: python ssi.py eval --run {run}")
+    return 0
+
+
+def sampling_of(variant: str) -> str:
+    return "uniform" if variant == "uniform" else "hybrid"
+
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# `eval`: closed-loop rollouts on initial states no demonstration started from. Perception runs lazily: only for
+# the To frames each plan uses (every n_action_steps), not for every control step.
+
+def perceive(composer: PerceptionComposer, obs: dict, phrases: list[str], pcfg, g, device) -> tuple[dict, dict]:
+    """One env observation → (the planner's obs step without (B, To) dims, the raw SSI for drawing)."""
+    import torch.nn.functional as F
+    x = _float_frames(obs["rgb"][None], device)                             # (1, V, 3, H, W)
+    ssi = composer(x, [obs["instruction"]], [phrases], generator=g)
+    rgb = F.interpolate(x[0], size=(pcfg.image_size,) * 2, mode="bilinear", antialias=True)
+    step = planner_obs(rgb, ssi["depth"][0], ssi["boxes"][0], ssi["scores"][0], ssi["tracks"][0],
+                       obs["proprio"].to(device), pcfg, x.shape[-1])
+    return step, {k: v[0].cpu() for k, v in ssi.items()}
+
+
+def draw_ssi(rgb: torch.Tensor, ssi: dict, scale: int = 2) -> torch.Tensor:
+    """One view's frame (H, W, 3) uint8 with its SSI drawn over it: layout map tint, boxes, tracks, depth inset."""
+    import cv2
+    H, W, _ = rgb.shape
+    img = rgb.numpy().copy()
+    tint = (ssi["layout"][0].clamp(0, 1) * 0.45)[..., None]
+    img = (torch.from_numpy(img).float() * (1 - tint) + torch.tensor([255.0, 200, 0]) * tint).to(torch.uint8).numpy()
+    img = cv2.resize(img, (W * scale, H * scale), interpolation=cv2.INTER_NEAREST)
+    for b, s in zip(ssi["boxes"], ssi["scores"]):
+        if s > 0.35:
+            p0, p1 = (b[:2] * scale).round().int().tolist(), (b[2:] * scale).round().int().tolist()
+            cv2.rectangle(img, p0, p1, (255, 255, 0), 1)
+    if "tracks" in ssi:
+        for tr in ssi["tracks"]:
+            pts = (tr * torch.tensor([W, H]) * scale).round().int().numpy().reshape(-1, 1, 2)
+            cv2.polylines(img, [pts], False, (0, 255, 0), 1, cv2.LINE_AA)
+            cv2.circle(img, tuple(pts[0, 0].tolist()), 2, (255, 0, 0), -1)
+    d = ssi["depth"].float().norm(dim=0)                                   # feature energy as an inset
+    d = ((d - d.min()) / (d.max() - d.min()).clamp_min(1e-6) * 255).to(torch.uint8).numpy()
+    inset = cv2.applyColorMap(cv2.resize(d, (W * scale // 4, H * scale // 4), interpolation=cv2.INTER_NEAREST),
+                              cv2.COLORMAP_VIRIDIS)[..., ::-1]
+    img[:inset.shape[0], -inset.shape[1]:] = inset
+    return torch.from_numpy(img)
+
+
+def write_video(frames: list[torch.Tensor], path: str, fps: int = 20) -> None:
+    import cv2
+    h, w, _ = frames[0].shape
+    out = cv2.VideoWriter(f"{path}.tmp.mp4", cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    for f in frames:
+        out.write(cv2.cvtColor(f.numpy(), cv2.COLOR_RGB2BGR))
+    out.release()
+    os.replace(f"{path}.tmp.mp4", path)
+
+
+def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig, seed: int, device,
+            video: str | None = None) -> tuple[bool, int]:
+    """One episode; returns (success, control steps)."""
+    obs, info = env.reset(seed=seed)
+    g = torch.Generator().manual_seed(seed)
+    policy = planner.Policy(model, num_steps=tc.ddim_steps, method="ddim",
+                            generator=torch.Generator(device=device).manual_seed(seed))
+    phrases = task_phrases(tc.suite, task)
+    pcfg, frames, steps = model.cfg, [], 0
+    while True:
+        if video:
+            step, ssi = perceive(composer, obs, phrases, pcfg, g, device)
+            frames.append(torch.cat([draw_ssi(obs["rgb"][v], {k: x[v] for k, x in ssi.items()})
+                                     for v in range(obs["rgb"].shape[0])], 1))
+            action = policy.act(step)
+        else:
+            action = policy.act(lambda o=obs: perceive(composer, o, phrases, pcfg, g, device)[0])
+        obs, _, terminated, truncated, info = env.step(action.cpu())
+        steps += 1
+        if terminated or truncated:
+            break
+    if video:
+        write_video(frames, video)
+    return bool(info["success"]), steps
+
+
+def evaluate(run: str, episodes: int, seed: int, device, video: bool = False) -> dict:
+    from tqdm import tqdm
+    tc, cfgs = load_config(run)
+    composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device)
+    model = planner.DAP(cfgs["planner"])
+    model.load_state_dict(load_file(os.path.join(run, "planner.pt"), "planner weights"))
+    model.to(device).eval()
+    tasks = task_indices(tc.suite, tc.tasks)
+    per_task, t0, total_steps = {}, time.time(), 0
+    bar = tqdm(total=len(tasks) * episodes, desc=f"eval {tc.suite}", unit="ep")
+    for k in tasks:
+        name = sim.SUITES[tc.suite][k].name
+        env = sim.make_env(tc.suite, k, robot=tc.robot, image_size=128, seed=eval_seed(k, 0, seed))
+        wins = 0
+        for i in range(episodes):
+            vid = os.path.join(run, "videos", f"{name}-{i}.mp4") if video and i < 2 else None
+            if vid:
+                os.makedirs(os.path.dirname(vid), exist_ok=True)
+            ok, n = rollout(env, k, composer, model, tc, eval_seed(k, i, seed), device, vid)
+            wins += ok
+            total_steps += n
+            bar.update(1)
+            bar.set_postfix(task=name[:20], success=f"{wins}/{i + 1}")
+        env.close()
+        per_task[name] = wins / episodes
+    bar.close()
+    mean = sum(per_task.values()) / len(per_task)
+    return {"suite": tc.suite, "robot": tc.robot, "variant": tc.variant, "seed": tc.seed, "eval_seed": seed,
+            "demos": tc.demos, "steps": tc.steps, "preset": tc.preset, "episodes": episodes, "tasks": per_task,
+            "mean": mean, "wall_s": round(time.time() - t0, 1), "control_steps": total_steps, "run": run,
+            "commit": git_commit(), "train_commit": _run_commit(run)}
+
+
+def _run_commit(run: str) -> str:
+    with open(os.path.join(run, "config.json")) as f:
+        return json.load(f).get("commit", "nogit")
+
+
+def success_table(result: dict) -> str:
+    lines = ["| task | success |", "|---|---|"]
+    lines += [f"| {name} | {100 * s:.0f}% |" for name, s in result["tasks"].items()]
+    lines.append(f"| **mean** | **{100 * result['mean']:.1f}%** |")
+    return "\n".join(lines)
+
+
+def cmd_eval(a) -> int:
+    if not os.path.isdir(a.run):
+        raise ValueError(f"--run {a.run}: no such run folder (runs are made by python ssi.py train)")
+    result = evaluate(a.run, a.episodes, a.seed, torch.device(a.device), a.video)
+    print(success_table(result))
+    base = os.path.join(a.run, f"eval-{a.seed}")
+    atomic_write_text(json.dumps(result, indent=1) + "\n", base + ".json")
+    atomic_write_text("task,success\n" + "".join(f"{k},{v}\n" for k, v in result["tasks"].items()), base + ".csv")
+    print(f"wrote {base}.json, {base}.csv and {write_result(result, a.results)}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Results: one JSON per (suite, variant, seed, commit) under results/; tables are built from these files only, so
+# the protocol can be completed over several sittings and every cell says how many seeds it holds.
+
+def write_result(result: dict, folder: str = "results") -> str:
+    path = os.path.join(folder, f"{result['suite']}-{result['variant']}-{result['seed']}-{result['commit']}.json")
+    atomic_write_text(json.dumps(result, indent=1) + "\n", path)
+    return path
+
+
+def results_table(folder: str = "results") -> str:
+    rows: dict[tuple[str, str], list[float]] = {}
+    for f in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
+        if f.endswith(".json"):
+            with open(os.path.join(folder, f)) as fh:
+                r = json.load(fh)
+            rows.setdefault((r["variant"], r["suite"]), []).append(100 * r["mean"])
+    suites = [s for s in sim.SUITES if any(k[1] == s for k in rows)]
+    if not suites:
+        return f"no results in {folder}/ yet: run python ssi.py protocol"
+    lines = ["| variant | " + " | ".join(suites) + " |", "|---|" + "---|" * len(suites)]
+    for v in VARIANTS:
+        if not any(k[0] == v for k in rows):
+            continue
+        cells = []
+        for s in suites:
+            xs = rows.get((v, s))
+            if not xs:
+                cells.append("—")
+            else:
+                m = sum(xs) / len(xs)
+                sd = (sum((x - m) ** 2 for x in xs) / max(1, len(xs) - 1)) ** 0.5
+                cells.append(f"{m:.1f} ± {sd:.1f} (n={len(xs)})" if len(xs) > 1 else f"{m:.1f} (n=1)")
+        lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def cmd_table(a) -> int:
+    print(results_table(a.results))
+    return 0
+
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# `protocol`: the paper's protocol (10 demos per task, 3 training seeds, 20 rollouts per task) for a set of variants.
+# Each cell is a train + eval that leaves results/<suite>-<variant>-<seed>-<commit>.json; finished cells are skipped,
+# an unfinished run is resumed, so the protocol can be completed over several sittings.
+
+def cmd_protocol(a) -> int:
+    commit = git_commit()
+    for variant in a.variants:
+        for seed in a.seeds:
+            if os.path.exists(os.path.join("results", f"{a.suite}-{variant}-{seed}-{commit}.json")):
+                print(f"{a.suite} {variant} seed {seed}: measured already")
+                continue
+            run = os.path.join("runs", f"{a.suite}-{variant}-{seed}")
+            args = ["train", "--suite", a.suite, "--robot", a.robot, "--variant", variant, "--seed", str(seed),
+                    "--demos", str(a.demos), "--preset", a.preset, "--device", a.device, "--out", run]
+            args += ["--steps", str(a.steps)] if a.steps else []
+            args += ["--tasks", str(a.tasks)] if a.tasks else []
+            if os.path.exists(os.path.join(run, "config.json")):
+                args = ["train", "--out", run, "--resume", "--device", a.device]
+                args += ["--steps", str(a.steps)] if a.steps else []
+            t0 = time.time()
+            if main(args) or main(["eval", "--run", run, "--episodes", str(a.episodes), "--device", a.device]):
+                return 2
+            print(f"{a.suite} {variant} seed {seed}: {time.time() - t0:.0f} s")
+    print(results_table())
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# `bench`: every module's speed and one action chunk end to end, the last line a JSON object.
+
+def cmd_bench(a) -> int:
+    torch.set_num_threads(a.threads)
+    every = not (a.sim or a.planner or a.perception)
+    out = {}
+    if a.sim or every:
+        r = sim.bench()
+        print(f"sim: {r['sim_steps_per_s']:.0f} control steps/s with both cameras at 128², "
+              f"{r['mj_steps_per_s']:.0f} mj_step/s")
+        out.update(sim_steps_per_s=r["sim_steps_per_s"], mj_steps_per_s=r["mj_steps_per_s"])
+    cfgs = module_configs(TrainConfig())
+    if a.planner or every:
+        for preset in ("paper", "cpu"):
+            make = planner.PlannerConfig.paper if preset == "paper" else planner.PlannerConfig.cpu
+            feat = (depth.DepthConfig.paper() if preset == "paper" else depth.DepthConfig.cpu()).feat_dim
+            r = planner.bench(make(proprio_dim=sim.PROPRIO_DIM, depth_channels=feat))
+            print(f"planner {preset}: {r['params'] / 1e6:.2f} M params, {r['train_samples_per_s']:.0f} train samples/s "
+                  f"(batch 64), chunk {r['chunk_ms_ddim16']:.1f} ms DDIM-16, {r['chunk_ms_ddpm100']:.1f} ms DDPM-100")
+            prefix = "planner_" if preset == "cpu" else "planner_paper_"
+            out.update({prefix + "params": r["params"], prefix + "train_samples_per_s": r["train_samples_per_s"],
+                        prefix + "chunk_ms_ddim16": r["chunk_ms_ddim16"],
+                        prefix + "chunk_ms_ddpm100": r["chunk_ms_ddpm100"]})
+    if a.perception or every:
+        out["depth_ms"] = depth.bench(depth.DepthNet(cfgs["depth"]), batch=1, threads=a.threads)
+        out["layout_ms"] = layout.bench(cfgs["layout"], threads=a.threads)["ms_per_frame"]
+        out["motion_ms"] = motion.bench(cfgs["motion"], views=2, points=64, threads=a.threads)
+        print(f"perception per 128² frame: depth {out['depth_ms']:.2f} ms, layout {out['layout_ms']:.2f} ms (one "
+              f"phrase); motion {out['motion_ms']:.2f} ms for 2 views × 64 points")
+    if every:
+        out["ssi_chunk_ms"] = chunk_ms(cfgs, a.threads)
+        print(f"one action chunk end to end (perception of 2 views for the To=2 frames + DDIM-16): "
+              f"{out['ssi_chunk_ms']:.1f} ms")
+    print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in out.items()}))
+    return 0
+
+
+@torch.no_grad()
+def chunk_ms(cfgs: dict, threads: int, repeats: int = 20) -> float:
+    """What a rollout pays per plan: perceive() on the To frames the plan reads, then one DDIM-16 sample."""
+    torch.set_num_threads(threads)
+    tc = TrainConfig()
+    composer = PerceptionComposer(depth.DepthNet(cfgs["depth"]), layout.Localiser(cfgs["layout"]),
+                                  motion.TrackTransformer(cfgs["motion"]), cfgs["planner"].n_points)
+    model = planner.DAP(cfgs["planner"]).eval()
+    obs = {"rgb": torch.randint(0, 256, (2, 128, 128, 3), dtype=torch.uint8),
+           "proprio": torch.zeros(sim.PROPRIO_DIM), "instruction": sim.SUITES[tc.suite][0].instruction}
+    phrases = task_phrases(tc.suite, 0)
+    g = torch.Generator().manual_seed(0)
+    times = []
+    for _ in range(repeats + 2):
+        t0 = time.perf_counter()
+        steps = [perceive(composer, obs, phrases, model.cfg, g, "cpu")[0] for _ in range(model.cfg.n_obs_steps)]
+        model.predict_action({k: torch.stack([s[k] for s in steps])[None] for k in steps[0]}, tc.ddim_steps, "ddim")
+        times.append(1000 * (time.perf_counter() - t0))
+    return sorted(times[2:])[len(times[2:]) // 2]
+
+
+def cmd_tracks(a) -> int:
+    if not os.path.exists(a.video):
+        raise ValueError(f"--video {a.video}: no such file")
+    out = motion.video_tracks(a.video)
+    atomic_save(out, a.out)
+    print(f"{a.out}: {out['tracks'].shape[1]} tracks over {out['num_frames']} frames "
+          f"({int(out['vis'].all(0).sum())} visible throughout)")
+    return 0
+
+
+COMMANDS = {"collect": cmd_collect, "train": cmd_train, "eval": cmd_eval, "protocol": cmd_protocol,
+            "table": cmd_table, "bench": cmd_bench, "tracks": cmd_tracks}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The command line. Bad input is one line naming the bad value and the valid choices, exit code 2, no traceback.
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _positive(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        v = 0
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{s!r} is not a positive integer")
+    return v
+
+
+def _nonneg(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        v = -1
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{s!r} is not a non-negative integer")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="ssi.py", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+
+    def common(q, suite="spatial"):
+        q.add_argument("--suite", default=suite, choices=list(sim.SUITES))
+        q.add_argument("--robot", default="panda", choices=list(sim.ROBOTS))
+        q.add_argument("--seed", type=_nonneg, default=0)
+
+    q = sub.add_parser("collect", help="record scripted-expert demonstrations")
+    common(q)
+    q.add_argument("--episodes", type=_positive, default=50, help="episodes per task")
+    q.add_argument("--tasks", type=_positive, default=None, help="first N tasks of the suite (default: all)")
+    q.add_argument("--out", default=None, help="folder (default data/<suite>_<robot>)")
+    q.add_argument("--labels", action="store_true", help="also record privileged labels (depth, boxes, tracks)")
+    q.add_argument("--image-size", type=_positive, default=128)
+
+    q = sub.add_parser("train", help="the main job: demonstrations, perception, planner")
+    common(q)
+    q.add_argument("--tasks", type=_positive, default=None, help="first N tasks of the suite (default: all)")
+    q.add_argument("--demos", type=_positive, default=10, help="demonstrations per task for the planner")
+    q.add_argument("--steps", type=_positive, default=None, help="planner training steps (default: the preset's)")
+    q.add_argument("--variant", default="ssi", choices=VARIANTS)
+    q.add_argument("--preset", default="cpu", choices=PRESETS)
+    q.add_argument("--stage", default="all", choices=STAGES)
+    q.add_argument("--device", default="cpu")
+    q.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    q.add_argument("--out", default=None, help="run folder (default runs/<suite>-<variant>-<seed>)")
+    q.add_argument("--data", default="data", help="where demonstrations are kept")
+    q.add_argument("--batch", type=_positive, default=None, help="planner batch size (default 64)")
+    q.add_argument("--perception-demos", type=_positive, default=None,
+                   help="labelled videos per task for depth/layout/motion (default 50)")
+    q.add_argument("--perception-steps", type=_positive, default=None,
+                   help="training steps of each perception module (default: the config's)")
+
+    q = sub.add_parser("eval", help="roll a trained run out on unseen initial states")
+    q.add_argument("--run", required=True)
+    q.add_argument("--episodes", type=_positive, default=20, help="rollouts per task")
+    q.add_argument("--seed", type=_nonneg, default=0)
+    q.add_argument("--video", action="store_true", help="write MP4s with the SSI drawn over the frames")
+    q.add_argument("--device", default="cpu")
+    q.add_argument("--results", default="results", help="where the result JSON goes")
+
+    q = sub.add_parser("protocol", help="the paper's protocol: variants × seeds, train + eval, results/*.json")
+    q.add_argument("--suite", default="spatial", choices=list(sim.SUITES))
+    q.add_argument("--robot", default="panda", choices=list(sim.ROBOTS))
+    q.add_argument("--variants", nargs="+", default=["ssi", "dp"], choices=VARIANTS)
+    q.add_argument("--seeds", nargs="+", type=_nonneg, default=[0, 1, 2])
+    q.add_argument("--demos", type=_positive, default=10)
+    q.add_argument("--steps", type=_positive, default=None)
+    q.add_argument("--episodes", type=_positive, default=20)
+    q.add_argument("--tasks", type=_positive, default=None)
+    q.add_argument("--preset", default="cpu", choices=PRESETS)
+    q.add_argument("--device", default="cpu")
+
+    q = sub.add_parser("table", help="the results table from results/*.json")
+    q.add_argument("--results", default="results")
+
+    q = sub.add_parser("bench", help="speed of the modules and of one chunk end to end")
+    q.add_argument("--sim", action="store_true")
+    q.add_argument("--planner", action="store_true")
+    q.add_argument("--perception", action="store_true")
+    q.add_argument("--threads", type=_positive, default=2)
+
+    q = sub.add_parser("tracks", help="Lucas–Kanade point tracks for any video")
+    q.add_argument("--video", required=True)
+    q.add_argument("--out", required=True)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.cmd](args) or 0
+    except ValueError as e:  # bad input found past argparse: one line, exit 2
+        print(f"ssi.py {args.cmd}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
