@@ -12,7 +12,8 @@ checkpoint) with the same interface.
 Public API
     DepthConfig                        sizes and training knobs; presets DepthConfig.cpu() (default), .paper()
     DepthNet(cfg)                      forward(frames (B,V,3,H,W) or (B,3,H,W) float32 in [0,1])
-                                         -> features (B,V,C,h,w), rel_depth (B,V,1,H,W) (larger = farther)
+                                         -> features (B,V,C,h,w), rel_depth (B,V,1,H,W) (larger = farther;
+                                         trained to be the depth normalised per image: median 0, mean |dev| 1)
     align_scale_shift(pred, target, valid) -> pred least-squares aligned per image (scale >= 0), (N,H,W)
     ssi_loss(pred, target, valid, ...)   scale-and-shift-invariant L1 + gradient matching (a scalar)
                                          (pred, target, valid: any (..., H, W), flattened to images)
@@ -24,7 +25,7 @@ Public API
     bench(model, batch=32, size=128, threads=2) -> ms per frame
 
 Sizes (cpu preset, 128×128 input): features are 16 channels × 16 × 16 = 4,096 floats = 16 KiB per view in float32
-(32 KiB per two-view step, ~1 GB for 30k steps; half that cached as float16). 80 k parameters, 36 M MACs per frame.
+(32 KiB per two-view step, ~1 GB for 30k steps; half that cached as float16). 80 k parameters, 35 M MACs per frame.
 
 Example
     cfg = DepthConfig.cpu(); net = DepthNet(cfg); opt = torch.optim.AdamW(net.parameters(), cfg.lr)
@@ -51,6 +52,7 @@ class DepthConfig:
     weight_decay: float = 1e-4
     jitter: float = 0.2               # colour-jitter strength in train_step (0 = off)
     flip: bool = True                 # horizontal flip in train_step (depth flips with the image)
+    anchor_weight: float = 1.0        # train_step's pull of the raw prediction to the normalised target (see there)
 
     @classmethod
     def cpu(cls) -> "DepthConfig":
@@ -94,7 +96,7 @@ class DepthNet(nn.Module):
         self.neck = _conv(w3 + w4, cfg.feat_dim)
         self.dec2 = _conv(cfg.feat_dim + w2, cfg.dec_dims[0])
         self.dec1 = _conv(cfg.dec_dims[0] + w1, cfg.dec_dims[1])
-        self.head = nn.Conv2d(cfg.dec_dims[1], 1, 3, 1, 1)
+        self.head = nn.Conv2d(cfg.dec_dims[1], 1, 1)  # 1x1: a 3x3 with one output channel runs 10x slower here
 
     def forward(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """frames (B,V,3,H,W) float [0,1] -> features (B,V,C,H/8,W/8), rel_depth (B,V,1,H,W). Without a view axis
@@ -168,8 +170,8 @@ def ssi_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor,
     the multi-scale gradient matching of the residual. Invariant to pred -> a*pred + b for any a > 0, b, and to the
     target's scale. Why not the least-squares fit (which depth_metrics uses): it fits an inverted map
     (larger = nearer) as well as the right one, and a network trained on two views settled on opposite signs per
-    view; constraining its scale to >= 0 left inverted or flat views with no gradient. Normalising keeps the sign
-    and pulls every pixel towards its target."""
+    view; constraining its scale to >= 0 left inverted or flat views with no gradient. Normalising keeps the sign;
+    train_step adds a non-invariant anchor term for the remaining trap at an exactly inverted map."""
     p, t, v = _flat3(pred, "pred"), _flat3(target, "target"), _flat3(valid, "valid").bool()
     if p.shape != t.shape or p.shape != v.shape:
         raise ValueError(f"pred/target/valid: expected equal shapes, got {tuple(pred.shape)}, "
@@ -255,8 +257,15 @@ def train_step(model: DepthNet, opt: torch.optim.Optimizer, frames: torch.Tensor
     v = (d > 0) & torch.isfinite(d) if valid is None else _flat3(valid, "valid").bool()
     x, d, v = _augment(x, torch.nan_to_num(d), v, model.cfg)
     model.train()
-    _, rel = model(x)
+    rel = model(x)[1][:, 0]
     loss = ssi_loss(rel, d, v, model.cfg.grad_weight, model.cfg.grad_scales)
+    # Any scale-invariant loss is stationary at an inverted map (the way to the target runs along the prediction
+    # itself, which the normalisation removes): from some initialisations the agentview map stayed inverted for 600
+    # steps (AbsRel 0.47, weight 0.1 did not help). Pulling the raw output to the normalised target has the same
+    # optimum and turned it round within 100 steps.
+    m = v.float()
+    anchor = ((rel - _normalise(d, v)).abs() * m).sum() / m.sum().clamp_min(1)
+    loss = loss + model.cfg.anchor_weight * anchor
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()

@@ -8,9 +8,10 @@ one-channel *layout map* B that the planner reads next to depth features and poi
 No weights can be downloaded here, so the default detector is a small CenterNet-style localiser trained on the
 simulator's privileged boxes: a phrase-free convolutional trunk gives features at 1/4 resolution, a phrase-
 conditioned head (FiLM from the pooled phrase tokens) predicts a centre heatmap, box size and sub-cell offset, and
-peaks are read out by 3×3 max-pool NMS — so several instances of one phrase ("red cube" twice in the spatial suite)
-are all found; the policy, not the localiser, decides which one the instruction means. Grounding DINO remains
-available as an optional backend (`GroundingDinoBackend`, transformers, local model only).
+peaks are read out by 3×3 max-pool NMS plus a box-level Fast NMS — so several instances of one phrase ("red cube"
+twice in the spatial suite) are all found; the policy, not the localiser, decides which one the instruction means.
+Grounding DINO remains available as an optional backend (`GroundingDinoBackend`, transformers, local model only).
+Cost: ≈46 MMAC a 128² frame for the trunk, ≈2.5 MMAC for each phrase's head (P phrases a frame: +~5% each).
 
 Training (`train_step`): CenterNet's penalty-reduced focal loss on the heatmap, L1 on log size and offset at the
 centres. Give it P phrases a frame — every phrase of the scene plus a few absent ones as negatives: the trunk then
@@ -27,7 +28,8 @@ Public API
                                               -> boxes (B,P,K,4), scores (B,P,K)
       .loss(frames, text, mask, gt_boxes (B,M,4), gt_valid (B,M)) -> scalar   (or (B,P,L,D), (B,P,M,4), (B,P,M))
     train_step(model, opt, frames, text, mask, gt_boxes, gt_valid) -> float  (AdamW lr 4e-3, wd 1e-4, cosine)
-    group_boxes(boxes (...,K,4), valid (...,K), names [K]) -> (phrases [P], boxes (...,P,M,4), valid (...,P,M))
+    group_boxes(boxes (...,K,4), valid (...,K), names [K], vocab=None) -> (phrases [P], boxes (...,P,M,4),
+                valid (...,P,M))
     layout_map(boxes (...,K,4), scores (...,K), H, W, threshold=0.35) -> (...,1,H,W)
     augment_boxes(boxes, scores, H, W, generator=None, p_translate=.., p_scale=.., p_delete=.., p_insert=..)
     box_metrics(pred_boxes, pred_scores, gt_boxes, gt_valid, iou=0.5, threshold=0.35) -> dict
@@ -66,6 +68,7 @@ class LayoutConfig:
     head_dim: int = 32          # channels of the phrase-conditioned head at 1/4 resolution
     max_boxes: int = 16         # K: boxes returned per phrase (padded with score 0)
     threshold: float = 0.35     # box confidence threshold (paper)
+    nms_iou: float = 0.5        # a box overlapping a higher-scoring one by more than this is dropped
     image_size: int = 128       # frames the model is trained on (any size works, multiples of 16 are exact)
     size_weight: float = 1.0    # L1 on log box size, in grid cells
     offset_weight: float = 1.0  # L1 on the sub-cell centre offset
@@ -235,17 +238,23 @@ class Localiser(nn.Module):
         N, _, h, w = out.shape
         heat = torch.sigmoid(out[:, 0])
         peaks = heat * (F.max_pool2d(heat, 3, 1, 1) == heat)  # a cell is a detection only if it is a local max
-        k = min(max_boxes, h * w)
+        k = min(2 * max_boxes, h * w)
         scores, idx = peaks.flatten(1).topk(k, dim=1)
-        rest = out[:, 1:].flatten(2).gather(2, idx.unsqueeze(1).expand(N, 4, k))  # (N,4,K)
+        rest = out[:, 1:].flatten(2).gather(2, idx.unsqueeze(1).expand(N, 4, k))  # (N,4,k)
         cx = (idx % w + torch.sigmoid(rest[:, 2])) * STRIDE
         cy = (idx // w + torch.sigmoid(rest[:, 3])) * STRIDE
         half_w, half_h = rest[:, 0].exp() * (STRIDE / 2), rest[:, 1].exp() * (STRIDE / 2)
         boxes = torch.stack([(cx - half_w).clamp(0, W), (cy - half_h).clamp(0, H),
                              (cx + half_w).clamp(0, W), (cy + half_h).clamp(0, H)], -1)
-        if k < max_boxes:
-            boxes = F.pad(boxes, (0, 0, 0, max_boxes - k))
-            scores = F.pad(scores, (0, max_boxes - k))
+        # Fast NMS (YOLACT): drop a box that overlaps a higher-scoring one. A large box whose centre lies on empty
+        # space (the eye-in-hand gripper: two fingers at the frame's corners) can raise two heat peaks; two
+        # identical objects side by side barely overlap and both stay.
+        over = box_iou(boxes, boxes).triu(diagonal=1).amax(1) > self.cfg.nms_iou
+        scores, order = scores.masked_fill(over, 0).topk(min(max_boxes, k), dim=1)
+        boxes = boxes.gather(1, order.unsqueeze(-1).expand(-1, -1, 4))
+        if boxes.shape[1] < max_boxes:
+            boxes = F.pad(boxes, (0, 0, 0, max_boxes - boxes.shape[1]))
+            scores = F.pad(scores, (0, max_boxes - scores.shape[1]))
         return boxes, scores
 
     @torch.no_grad()
@@ -276,26 +285,30 @@ def train_step(model: Localiser, opt: torch.optim.Optimizer, frames: torch.Tenso
     return loss.item()
 
 
-def group_boxes(boxes: torch.Tensor, valid: torch.Tensor, names: list[str]):
+def group_boxes(boxes: torch.Tensor, valid: torch.Tensor, names: list[str], vocab: list[str] | None = None):
     """Group the simulator's per-object boxes by phrase (duplicates = identical objects).
-    boxes (...,K,4), valid (...,K), names K phrases → phrases P distinct (first-seen order),
-    boxes (...,P,M,4), valid (...,P,M) with M the most instances of one phrase."""
+    boxes (...,K,4), valid (...,K), names K phrases → phrases P, boxes (...,P,M,4), valid (...,P,M), M the most
+    instances of one phrase. P: the distinct names in first-seen order, or `vocab` (a phrase of vocab absent from
+    names gets no valid box: a negative row), which gives frames of different scenes one table to index."""
     if boxes.shape[-2] != len(names) or valid.shape != boxes.shape[:-1]:
         raise ValueError(f"boxes (...,K,4) and valid (...,K) must match {len(names)} names, "
                          f"got {tuple(boxes.shape)} and {tuple(valid.shape)}")
-    phrases = list(dict.fromkeys(names))
+    if vocab is not None and not set(names) <= set(vocab):
+        raise ValueError(f"vocab must hold every name; missing {sorted(set(names) - set(vocab))}")
+    phrases = list(dict.fromkeys(names)) if vocab is None else list(vocab)
     slots = [[k for k, n in enumerate(names) if n == p] for p in phrases]
-    M = max((len(s) for s in slots), default=0)
+    M = max([len(s) for s in slots] + [1])
     # index K (one past the end) is a padding slot: a zero box, never valid
-    index = torch.tensor([s + [len(names)] * (M - len(s)) for s in slots], dtype=torch.long)
+    index = torch.tensor([s + [len(names)] * (M - len(s)) for s in slots], dtype=torch.long).view(len(phrases), M)
     pad_b = torch.cat([boxes, boxes.new_zeros(*boxes.shape[:-2], 1, 4)], -2)
     pad_v = torch.cat([valid.bool(), valid.new_zeros(*valid.shape[:-1], 1).bool()], -1)
     return phrases, pad_b[..., index, :], pad_v[..., index]
 
 
 def layout_map(boxes: torch.Tensor, scores: torch.Tensor, H: int, W: int, threshold: float = 0.35) -> torch.Tensor:
-    """Boxes (...,K,4) pixels + scores (...,K) → layout map (...,1,H,W): each box whose score passes the threshold
-    is filled with its score (pixel centre inside the half-open box), overlaps keep the maximum, the rest is 0."""
+    """Boxes (...,K,4) pixels + scores (...,K) → layout map (...,1,H,W): each box with score > threshold is
+    filled with its score (pixel centre inside the half-open box), overlaps keep the maximum, the rest is 0.
+    Memory: one (...,K,H,W) float tensor."""
     if boxes.shape[-1] != 4 or scores.shape != boxes.shape[:-1]:
         raise ValueError(f"boxes must be (...,K,4) and scores (...,K), got {tuple(boxes.shape)} and "
                          f"{tuple(scores.shape)}")
@@ -304,7 +317,7 @@ def layout_map(boxes: torch.Tensor, scores: torch.Tensor, H: int, W: int, thresh
     in_x = (xs >= boxes[..., 0:1]) & (xs < boxes[..., 2:3])                      # (...,K,W)
     in_y = (ys >= boxes[..., 1:2]) & (ys < boxes[..., 3:4])                      # (...,K,H)
     value = torch.where(scores > threshold, scores, torch.zeros_like(scores))
-    fill = (in_y.unsqueeze(-1) & in_x.unsqueeze(-2)) * value[..., None, None]    # (...,K,H,W)
+    fill = (in_y * value.unsqueeze(-1)).unsqueeze(-1) * in_x.unsqueeze(-2)         # (...,K,H,W), one allocation
     if fill.shape[-3] == 0:
         return boxes.new_zeros(*boxes.shape[:-2], 1, H, W)
     return fill.amax(-3, keepdim=True)
@@ -445,7 +458,8 @@ class GroundingDinoBackend:
 def bench(cfg: LayoutConfig | None = None, image_size: int = 128, phrases: int = 1, threads: int = 2,
           batch: int = 1, reps: int = 30) -> dict:
     """Milliseconds per frame of Localiser.detect (random weights; the cost does not depend on them) with `phrases`
-    phrases a frame, on `threads` CPU threads. Returns dict(ms_per_frame, batch, phrases, threads, image_size)."""
+    phrases a frame, on `threads` CPU threads. Returns dict(ms_per_frame (median), ms_min, batch, phrases, threads,
+    image_size)."""
     cfg = cfg or LayoutConfig()
     model = Localiser(cfg).eval()
     frames = torch.rand(batch, 3, image_size, image_size)
@@ -463,5 +477,6 @@ def bench(cfg: LayoutConfig | None = None, image_size: int = 128, phrases: int =
     finally:
         torch.set_num_threads(old)
     times.sort()
-    return dict(ms_per_frame=1000 * times[len(times) // 2] / batch, batch=batch, phrases=phrases, threads=threads,
-                image_size=image_size)
+    # the minimum is the least disturbed by other processes on a shared machine; the median is what is typical
+    return dict(ms_per_frame=1000 * times[len(times) // 2] / batch, ms_min=1000 * times[0] / batch, batch=batch,
+                phrases=phrases, threads=threads, image_size=image_size)

@@ -15,7 +15,7 @@ embedding. Two additions for small models, not in ATM: each track token also get
 and a linear embedding of the RGB + layout values in a 3x3 neighbourhood around it, and the head predicts offsets
 from the start (so step 0 is exact). A pre-norm transformer mixes all tokens; a linear head turns each track token
 into time_patch future (x, y). Loss: 10 * visibility-weighted track MSE (invisible points weigh 0.1) + 1 * MSE of
-the masked patches.
+the masked patches (the cpu preset masks nothing and so trains on the track loss alone; see MotionConfig.cpu).
 
 Ground-truth tracks come from the simulator's labels (sim.episode_tracks) or, for any video, from `lk_tracks`:
 OpenCV pyramidal Lucas-Kanade with a forward-backward check, keeping moving points plus a grid, as ATM keeps tracks.
@@ -92,8 +92,12 @@ class MotionConfig:
         """Trains in minutes on 2 CPU cores: 64^2 input, 8-px patches (still 64 tokens), width 96, depth 3.
 
         One token per point (time_patch = horizon): the future is masked, so ATM's 4 tokens of a point carry the
-        same input, and they made prediction 2.5x slower here (2 x 64 points: 85 vs 34 ms, 1 busy thread)."""
-        return cls(image_size=64, patch_size=8, width=96, depth=3, heads=4, dropout=0.0, time_patch=16, lr=1e-3)
+        same input, and they made prediction 2.5x slower here (2 x 64 points: 85 vs 34 ms, 1 busy thread).
+        No patch masking (so no reconstruction loss): in a few hundred steps it only slows the track loss down
+        (toy scenes, 80 steps: ADE 0.95 px unmasked, 1.37 with masking and recon x0.1, 3.7 = no better than
+        still with ATM's masking and weights); the paper preset keeps ATM's MAE objective."""
+        return cls(image_size=64, patch_size=8, width=96, depth=3, heads=4, dropout=0.0, time_patch=16, lr=1e-3,
+                   mask_ratio=0.0)
 
 
 # ---- coordinates and metrics ----
@@ -220,7 +224,8 @@ class TrackTransformer(nn.Module):
                 points: torch.Tensor, mask_ratio: float = 0.0) -> dict:
         """frames (B,3,H,W) [0,1], text (B,L,text_dim), text_mask (B,L) True = real, layout (B,1,h,w) [0,1],
         points (B,N,2) normalised start points. Returns {"tracks" (B,N,H',2), "patches" (B,P,3p^2) predicted,
-        "target" (B,P,3p^2), "masked" (B,P) bool} — the last three feed the reconstruction loss."""
+        "target" (B,P,3p^2), "masked" (B,P) bool} — the last three feed the reconstruction loss (patches and
+        target are None when nothing is masked)."""
         self._check(frames, text, text_mask, layout, points)
         cfg = self.cfg
         B, N = points.shape[:2]
@@ -259,6 +264,8 @@ class TrackTransformer(nn.Module):
         # Offsets from the start, so step 0 is exact.
         delta = self.track_head(x[:, -N * K:]).reshape(B, N, cfg.horizon, 2)
         tracks = points[:, :, None] + torch.cat([torch.zeros_like(delta[:, :, :1]), delta[:, :, 1:]], 2)
+        if not n_mask:
+            return {"tracks": tracks, "patches": None, "target": None, "masked": masked}
         p = cfg.patch_size
         target = F.unfold(pix[:, :3], p, stride=p).transpose(1, 2)       # (B, P, 3p^2)
         return {"tracks": tracks, "patches": self.patch_head(x[:, :P]), "target": target, "masked": masked}
@@ -281,7 +288,7 @@ def track_loss(out: dict, tracks: torch.Tensor, vis: torch.Tensor, cfg: MotionCo
     w = torch.where(vis.bool(), 1.0, cfg.invisible_weight)[..., None]
     track = (w * (out["tracks"] - tracks) ** 2).mean()
     m = out["masked"]
-    recon = ((out["patches"] - out["target"]) ** 2)[m].mean() if bool(m.any()) else out["patches"].sum() * 0
+    recon = ((out["patches"] - out["target"]) ** 2)[m].mean() if bool(m.any()) else torch.zeros((), device=m.device)
     loss = cfg.track_weight * track + cfg.recon_weight * recon
     return loss, {"track": float(track.detach()), "recon": float(recon.detach())}
 
@@ -384,14 +391,14 @@ def train_step(model: TrackTransformer, opt: torch.optim.Optimizer, batch: dict,
 def make_windows(frames: torch.Tensor, tracks_px: torch.Tensor, vis: torch.Tensor, horizon: int = 16,
                  stride: int = 1) -> dict:
     """Training windows from one video: frames (T,H,W,3) uint8, tracks_px (T,N,2), vis (T,N) ->
-    {"frames" (W,3,H,W) [0,1], "tracks" (W,N,horizon,2) normalised, "vis" (W,N,horizon)}, one window per start
+    {"frames" (n,3,H,W) [0,1], "tracks" (n,N,horizon,2) normalised, "vis" (n,N,horizon)}, one window per start
     t0 = 0, stride, ...; steps past the end repeat the last frame (the scene has stopped)."""
     T, H, W, _ = frames.shape
     if tracks_px.shape[0] != T or vis.shape != tracks_px.shape[:2]:
         raise ValueError(f"tracks_px: expected ({T}, N, 2) with vis ({T}, N), "
                          f"got {tuple(tracks_px.shape)} and {tuple(vis.shape)}")
     t0 = torch.arange(0, T, stride)
-    steps = (t0[:, None] + torch.arange(horizon)).clamp(max=T - 1)      # (W, horizon)
+    steps = (t0[:, None] + torch.arange(horizon)).clamp(max=T - 1)      # (n, horizon)
     return {"frames": frames[t0].permute(0, 3, 1, 2).float() / 255,
             "tracks": to_normalised(tracks_px[steps].transpose(1, 2).float(), (H, W)),
             "vis": vis[steps].transpose(1, 2)}
@@ -414,7 +421,12 @@ def lk_tracks(frames: torch.Tensor, query: torch.Tensor | None = None, fb_px: fl
     if query is None:
         ys, xs = torch.meshgrid(torch.arange(spacing / 2, H, spacing), torch.arange(spacing / 2, W, spacing),
                                 indexing="ij")
-        cand = torch.stack([xs, ys], -1).reshape(-1, 2)
+        cells = (torch.arange(grid) + 0.5) / grid
+        g1 = torch.stack(torch.meshgrid(cells, cells, indexing="xy"), -1).reshape(-1, 2)
+        g2 = (g1 + 0.5 / grid).clamp(max=1 - 0.25 / grid)                 # the second, offset grid
+        fixed = to_pixels(torch.cat([g1, g2]), (H, W))
+        cand = torch.cat([torch.stack([xs, ys], -1).reshape(-1, 2), fixed])
+        always = torch.arange(len(cand)) >= len(cand) - len(fixed)
     else:
         if query.ndim != 2 or query.shape[1] != 2 or query.shape[0] < 1:
             raise ValueError(f"query: expected (N >= 1, 2) pixel (x, y), got shape {tuple(query.shape)}")
@@ -440,13 +452,8 @@ def lk_tracks(frames: torch.Tensor, query: torch.Tensor | None = None, fb_px: fl
     tracks, vis = torch.stack(tracks) + 0.5, torch.stack(vis)
     if query is not None:
         return tracks, vis
-    moving = tracks.var(dim=0).sum(-1) > min_var if T > 1 else torch.zeros(len(cand), dtype=torch.bool)
-    cells = (torch.arange(grid) + 0.5) / grid
-    g1 = torch.stack(torch.meshgrid(cells, cells, indexing="xy"), -1).reshape(-1, 2)
-    g2 = (g1 + 0.5 / grid).clamp(max=1 - 0.25 / grid)                     # the second, offset grid
-    fixed = to_pixels(torch.cat([g1, g2]), (H, W))
-    grid_tracks, grid_vis = lk_tracks(frames, fixed, fb_px=fb_px, win=win, levels=levels)
-    return torch.cat([tracks[:, moving], grid_tracks], 1), torch.cat([vis[:, moving], grid_vis], 1)
+    keep = (tracks.var(dim=0, correction=0).sum(-1) > min_var) | always
+    return tracks[:, keep], vis[:, keep]
 
 
 def read_video(path: str, size: int | None = None, max_frames: int | None = None) -> torch.Tensor:

@@ -94,16 +94,20 @@ class PlannerConfig:
     def cpu(cls, **overrides) -> "PlannerConfig":
         """Sized so a 10-task planner trains in ~20 min on 2 cores (measured figures in the comments)."""
         return cls._make(dict(
-            # Earlier probe (DESIGN.md) with 64² RGB / 4×4 / 4 layers / 16 points: 50–64 samples/s. The cuts below:
-            image_size=64,                   # 4× fewer pixels than 128²; 64² still shows the objects and gripper
-            rgb_base=16,                     # lean stem 16-32-64-128: the first conv's output dominates a CNN's cost
-            depth_size=16, layout_size=16,   # a blurry box map / coarse depth needs little resolution: at 16² the
-                                             # two extra CNNs cost ~1/10 of the RGB one instead of as much
+            # Why each cut (CPU time of one training step at batch 64, 1 thread, fwd + bwd, this 2-core EPYC, measured
+            # while five other jobs shared it). The fusion transformer is FLOP-bound at ~25 GFLOPS/core, so tokens ×
+            # layers decide most of the cost; a first cut (64² RGB, 16-32-64-128 stem, 3 layers, 16 points, U-Net
+            # 64/128/256) cost 1,640 ms: RGB CNN 285, depth 142, layout 21, transformer 761, U-Net 392.
+            image_size=64,                   # 4× fewer pixels than 128²; 64² still shows the objects and the gripper
+            rgb_base=8,                      # stem 8-16-32-64: RGB CNN 285 → 121 ms (the first convs dominate)
+            feat_dim=64,                     # 64-d cell features per modality: halves the last convs and the token MLP
+            depth_size=16, layout_size=16,   # coarse depth / a blurry box map need little resolution: depth 142 → 64
+                                             # ms, layout 21 → 15 ms (at 128² the layout CNN cost as much as RGB)
             grid=4,                          # 16 spatial tokens per view instead of 64
-            n_points=16,                     # 32 track tokens instead of 128 (with the grid: 65 tokens, not 257)
-            layers=3, heads=4, mlp_ratio=2,  # transformer FLOPs ∝ layers·(4+2·mlp)·d²·tokens: ~4× below paper
-            down_dims=(64, 128, 256),        # the U-Net is ~7% of a step at the paper width and dominates the
-                                             # DDIM latency at batch 1; 64/128/256 keeps a chunk well under 30 ms
+            n_points=8,                      # 16 track tokens: 1 + 32 + 16 = 49 tokens per step (paper: 257)
+            layers=2, heads=4, mlp_ratio=2,  # transformer 761 → 394 ms (3 → 2 layers, 65 → 49 tokens)
+            down_dims=(32, 64, 128),         # U-Net 392 → 153 ms; (48, 96, 192) costs 260 ms
+            step_embed_dim=64,
             warmup=100,                      # short runs (a few thousand steps) cannot spend 500 on warm-up
         ), overrides)
 
@@ -141,14 +145,15 @@ class PlannerConfig:
         return {k: v for k, v in dataclasses.asdict(self).items() if k not in train_only}
 
 
-# The experiments' variants as switch sets: PlannerConfig.cpu(**VARIANTS["dp"]).
+# The experiments' variants as switch sets: PlannerConfig.cpu(**VARIANTS["dp"]). The ablations drop one SSI signal
+# and keep RGB (the paper's full > motion+depth ≈ motion+layout); "ssi-only" drops RGB instead.
 VARIANTS = {
-    "full": dict(use_rgb=True, use_depth=True, use_layout=True, use_tracks=True),
-    "ssi": dict(use_rgb=False, use_depth=True, use_layout=True, use_tracks=True),      # SSI only, no RGB
-    "dp": dict(use_rgb=True, use_depth=False, use_layout=False, use_tracks=False),     # Diffusion Policy baseline
-    "atm": dict(use_rgb=True, use_depth=False, use_layout=False, use_tracks=True),     # ATM-like
-    "motion_depth": dict(use_rgb=False, use_depth=True, use_layout=False, use_tracks=True),
-    "motion_layout": dict(use_rgb=False, use_depth=False, use_layout=True, use_tracks=True),
+    "ssi": dict(use_rgb=True, use_depth=True, use_layout=True, use_tracks=True),            # the full SSI-Policy
+    "dp": dict(use_rgb=True, use_depth=False, use_layout=False, use_tracks=False),          # Diffusion Policy
+    "atm": dict(use_rgb=True, use_depth=False, use_layout=False, use_tracks=True),          # ATM-like
+    "motion+depth": dict(use_rgb=True, use_depth=True, use_layout=False, use_tracks=True),
+    "motion+layout": dict(use_rgb=True, use_depth=False, use_layout=True, use_tracks=True),
+    "ssi-only": dict(use_rgb=False, use_depth=True, use_layout=True, use_tracks=True),      # SSI without RGB
 }
 
 
@@ -445,6 +450,10 @@ class DAP(nn.Module):
         return s.reshape(B, -1)
 
     # ---- diffusion
+    def forward(self, obs: dict, actions: torch.Tensor) -> torch.Tensor:
+        """The training loss (as LeRobot's policies): what DistributedDataParallel wraps."""
+        return self.compute_loss(obs, actions)
+
     def compute_loss(self, obs: dict, actions: torch.Tensor) -> torch.Tensor:
         """Epsilon-prediction MSE on a normalised chunk; actions (B, H, action_dim) in real units."""
         c = self.cfg
@@ -528,17 +537,19 @@ def make_optimizer(model: DAP, total_steps: int) -> tuple[torch.optim.Optimizer,
     return opt, torch.optim.lr_scheduler.LambdaLR(opt, factor)
 
 
-def train_step(model: DAP, ema: EMA | None, opt: torch.optim.Optimizer, sched, obs: dict, actions: torch.Tensor) -> float:
-    """One optimisation step; returns the loss."""
+def train_step(model: nn.Module, ema: EMA | None, opt: torch.optim.Optimizer, sched, obs: dict,
+               actions: torch.Tensor) -> float:
+    """One optimisation step; returns the loss. `model` is a DAP or a DistributedDataParallel around one: the loss
+    goes through its __call__ (DAP.forward) so that DDP's gradient hooks fire."""
     model.train()
-    loss = model.compute_loss(obs, actions)
+    loss = model(obs, actions)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
     if sched is not None:
         sched.step()
     if ema is not None:
-        ema.update(model)
+        ema.update(getattr(model, "module", model))
     return loss.item()
 
 
@@ -555,20 +566,32 @@ class Policy:
         self.history = collections.deque(maxlen=self.model.cfg.n_obs_steps)
         self.queue = collections.deque()
 
-    def act(self, obs_step: dict) -> torch.Tensor:
-        """obs_step: one env step's modalities without (B, To) dims, e.g. "rgb" (V, 3, H, W). Returns (action_dim,)."""
-        self.model.check_obs(obs_step, batched=False)
-        step = {k: obs_step[k] for k in self.model.expected_shapes()}
+    def act(self, obs_step) -> torch.Tensor:
+        """obs_step: one env step's modalities without (B, To) dims, e.g. "rgb" (V, 3, H, W) — or a function
+        returning them, called only if a plan reads that step: costly perception then runs for the To frames of
+        each plan, not for every control step. Returns (action_dim,)."""
+        if not callable(obs_step):
+            self.model.check_obs(obs_step, batched=False)
         if not self.history:
-            self.history.extend([step] * self.model.cfg.n_obs_steps)
+            self.history.extend([obs_step] * self.model.cfg.n_obs_steps)
         else:
-            self.history.append(step)
+            self.history.append(obs_step)
         if not self.queue:
-            obs = {k: torch.stack([h[k] for h in self.history])[None] for k in step}
+            steps = [self._resolve(i) for i in range(len(self.history))]
+            obs = {k: torch.stack([h[k] for h in steps])[None] for k in steps[0]}
             pred = self.model.predict_action(obs, self.num_steps, self.method, self.generator)[0]
             To, n = self.model.cfg.n_obs_steps, self.model.cfg.n_action_steps
             self.queue.extend(pred[To - 1: To - 1 + n])
         return self.queue.popleft()
+
+    def _resolve(self, i: int) -> dict:
+        h = self.history[i]
+        if callable(h):
+            h = h()
+            self.history = collections.deque([h if x is self.history[i] else x for x in self.history],
+                                             maxlen=self.history.maxlen)   # a duplicated first frame resolves once
+        self.model.check_obs(h, batched=False)
+        return {k: h[k] for k in self.model.expected_shapes()}
 
 
 # ---------------------------------------------------------------------------------------------------------- bench

@@ -402,14 +402,15 @@ def build_xml(objects: list, robot: str) -> str:
     return f"""<mujoco model="ssi_tabletop">
 <compiler angle="radian" autolimits="true"/>
 <option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
-<visual><quality shadowsize="0" offsamples="0"/><global offwidth="1024" offheight="1024"/></visual>
+<visual><quality shadowsize="0" offsamples="0" numquads="1" numslices="12" numstacks="3"/><global offwidth="1024" offheight="1024"/></visual>
 <worldbody>
 <light directional="true" pos="0.5 0 2" dir="0 0 -1" diffuse="0.6 0.6 0.6"/>
 <light pos="1.2 -0.8 1.5" dir="-0.6 0.5 -0.8" diffuse="0.3 0.3 0.3"/>
-<geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -0.75" rgba="0.35 0.35 0.38 1" contype="0" conaffinity="0"/>
+<geom name="floor" type="plane" size="3 3 1" pos="0 0 -0.75" rgba="0.35 0.35 0.38 1" contype="0" conaffinity="0"/>
 <geom name="table" type="box" size="0.5 0.65 0.02" pos="0.45 0 -0.02" rgba="0.78 0.72 0.62 1"
       contype="0" conaffinity="0"/>
-<geom name="table_top" type="plane" size="0.5 0.65 0.01" pos="0.45 0 0" rgba="0 0 0 0"
+<!-- collisions use a plane (fewer contacts than a box); hidden, so renders draw no grid of plane quads -->
+<geom name="table_top" type="plane" size="0.5 0.65 0.5" pos="0.45 0 0" rgba="0 0 0 0" group="3"
       contype="1" conaffinity="1" friction="0.7 0.01 0.001"/>
 <camera name="agentview" pos="{_f(cam_pos)}" xyaxes="{_camera_xyaxes(cam_pos, cam_target)}" fovy="55"/>
 {arm}
@@ -422,7 +423,7 @@ def build_xml(objects: list, robot: str) -> str:
 
 # ---------------------------------------------------------------------------------------------- tasks
 WORKSPACE = (0.36, 0.68, -0.24, 0.24)            # x0, x1, y0, y1 where objects are placed
-CAB_KEEPOUT = (0.47, 0.78, -0.03, 0.45)          # cabinet and its opened drawer
+CAB_KEEPOUT = (0.47, 0.78, -0.06, 0.45)          # cabinet, its opened drawer and handle
 PLATE_FAR = (0.56, 0.64, -0.22, -0.12)           # where the plate starts when it must be pushed to the front
 FRONT_X = 0.44                                   # "front" = plate centre closer to the robot than this
 
@@ -492,6 +493,18 @@ def _object() -> list:
     return tasks
 
 
+def _push_lane_clear(scene: list):
+    """Layout test for push tasks: no object in the plate's path to the front nor where the fingers come down."""
+    fp = {o.key: FOOTPRINT[o.kind] for o in scene}
+
+    def ok(L):
+        px, py, *_ = L["plate"]
+        x0, x1 = FRONT_X - 0.04 - PLATE_R, px + PLATE_R + 0.05
+        return all(not (x - fp[k] < x1 and x + fp[k] > x0 and abs(y - py) < PLATE_R + fp[k])
+                   for k, (x, y, *_) in L.items() if k != "plate")
+    return ok
+
+
 def _goal() -> list:
     cab, plate, bowl = _o("cabinet", "", "cabinet", "cabinet"), _o("plate", "white", "plate", "plate"), \
         _o("bowl", "gray", "bowl", "bowl")
@@ -515,6 +528,7 @@ def _goal() -> list:
              [("on", "green_cube", "cabinet")], [("pick", "green_cube", "cabinet", "on")]),
             ("can_in_bowl", "put the yellow can in the bowl", ["yellow can", "bowl"],
              [("in", "yellow_can", "bowl")], [("pick", "yellow_can", "bowl", "in")])]
+    # (the goal scene has no room for a clear push lane beside the cabinet: pushed objects rarely matter there)
     return [Task(f"goal_{n}", ins, objs, scene, g, p, region=reg) for n, ins, objs, g, p in spec]
 
 
@@ -559,13 +573,15 @@ def _long() -> list:
             ("open_drawer_cube_in", "open the drawer and put the blue cube in it", ["drawer", "blue cube"],
              [cab, blue, red, plate], [("open",), ("in", "blue_cube", "drawer")],
              [("open",), ("pick", "blue_cube", "drawer", "in")], 0.0, {})]
-    return [Task(f"long_{n}", ins, objs, sc, g, p, region=reg, drawer=d)
+    return [Task(f"long_{n}", ins, objs, sc, g, p, region=reg, drawer=d,
+                 accept=_push_lane_clear(sc) if p[0][0] == "push" else None)
             for n, ins, objs, sc, g, p, d, reg in spec]
 
 
 SUITES = {"spatial": _spatial(), "object": _object(), "goal": _goal(), "long": _long()}
-# ~1.5x the scripted expert's longest episode in each suite (measured with expert_success on panda and arx5)
-STEP_LIMITS = {"spatial": 220, "object": 220, "goal": 300, "long": 450}
+# ~1.5x the scripted expert's longest episode per suite (expert_stats, 50 seeds per task, panda and arx5:
+# longest 92 / 72 / 103 / 137 steps)
+STEP_LIMITS = {"spatial": 140, "object": 110, "goal": 160, "long": 210}
 
 HALF = {"cube": CUBE_H, "can": CAN_H, "plate": PLATE_H, "bowl": BOWL_H, "basket": BASKET_H, "box": BOX_HALF[2]}
 CAMERAS = ["agentview", "eye_in_hand"]
@@ -1059,6 +1075,7 @@ def expert_success(suite: str, robot: str = "panda", seeds=range(50)) -> dict:
 
 def bench(steps: int = 300, image_size: int = 128, robot: str = "panda") -> dict:
     """Control steps/s with both cameras rendered (one thread) and the raw mj_step rate of the same model."""
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)
     env = make_env("goal", 1, robot, image_size)
     env.reset(seed=0)
@@ -1072,6 +1089,7 @@ def bench(steps: int = 300, image_size: int = 128, robot: str = "panda") -> dict
     mujoco.mj_step(env.model, env.data, nstep=5000)
     mj_rate = 5000 / (time.perf_counter() - t0)
     env.close()
+    torch.set_num_threads(threads)
     return {"sim_steps_per_s": round(sim_rate, 1), "mj_steps_per_s": round(mj_rate, 1), "image_size": image_size,
             "robot": robot}
 

@@ -37,17 +37,10 @@ import motion
 import planner
 import sim
 
-VARIANTS = ("ssi", "dp", "atm", "motion+depth", "motion+layout", "uniform", "ssi-only")
-# Which SSI signals (and RGB) the planner sees, per variant (paper Table I and the ablations).
-VARIANT_INPUTS = {
-    "ssi":           dict(use_rgb=True,  use_depth=True,  use_layout=True,  use_tracks=True),
-    "dp":            dict(use_rgb=True,  use_depth=False, use_layout=False, use_tracks=False),
-    "atm":           dict(use_rgb=True,  use_depth=False, use_layout=False, use_tracks=True),
-    "motion+depth":  dict(use_rgb=True,  use_depth=True,  use_layout=False, use_tracks=True),
-    "motion+layout": dict(use_rgb=True,  use_depth=False, use_layout=True,  use_tracks=True),
-    "uniform":       dict(use_rgb=True,  use_depth=True,  use_layout=True,  use_tracks=True),
-    "ssi-only":      dict(use_rgb=False, use_depth=True,  use_layout=True,  use_tracks=True),
-}
+# The planner's inputs per variant (paper Table I and the ablations); "uniform" is the full model whose ICMP query
+# points are all uniform (no hybrid sampling).
+VARIANT_INPUTS = {**planner.VARIANTS, "uniform": planner.VARIANTS["ssi"]}
+VARIANTS = tuple(VARIANT_INPUTS)
 PRESETS = ("cpu", "paper")
 # Demonstration seeds live in [0, EVAL_SEED_BASE); evaluation seeds start at EVAL_SEED_BASE, so no rollout ever
 # starts from a layout seen in training (LIBERO evaluates on fixed initial states disjoint from the demos).
@@ -253,10 +246,10 @@ class TrainConfig:
     variant: str = "ssi"
     preset: str = "cpu"
     seed: int = 0
-    steps: int = 4000               # planner optimisation steps
+    steps: int = 2000               # planner optimisation steps (~20 min at batch 64 on 2 cores)
     batch: int = 64
-    depth_steps: int = 1500
-    layout_steps: int = 1500
+    depth_steps: int = 800
+    layout_steps: int = 1000
     motion_steps: int = 2000
     perception_batch: int = 32
     frame_stride: int = 4           # perception trains on every 4th frame: neighbours are near-duplicates
@@ -430,17 +423,25 @@ def fit(stage: str, opt: torch.optim.Optimizer, steps: int, step_fn, log: RunLog
 # MDE and LGOL training data: every `stride`-th frame of the labelled videos, one row per (frame, view).
 
 def frame_set(files: list[tuple[str, int]], stride: int) -> dict:
-    rgb, dep, boxes, valid, names = [], [], [], [], []
+    """rgb (N, H, W, 3) uint8 and depth (N, H, W) of every (frame, view); the boxes grouped by phrase over the
+    set's vocabulary: boxes (N, P, M, 4), valid (N, P, M) (a phrase absent from a scene is all-invalid: a negative),
+    and per frame the vocabulary indices of the phrases its scene holds."""
+    rgb, dep, raw = [], [], []
     for path, _ in files:
         ep = load_labelled(path)
         ts = torch.arange(0, len(ep["rgb"]), stride)
-        rgb.append(sim.decode_rgb(ep)[ts].flatten(0, 1))                    # (t·V, H, W, 3) uint8
-        dep.append(sim.decode_depth(ep)[ts].flatten(0, 1).half())          # (t·V, H, W) metres
+        rgb.append(sim.decode_rgb(ep)[ts].flatten(0, 1))
+        dep.append(sim.decode_depth(ep)[ts].flatten(0, 1).half())
         lab = ep["labels"]
-        boxes.append(lab["boxes"][ts].flatten(0, 1))
-        valid.append(lab["box_valid"][ts].flatten(0, 1))
-        names += [lab["box_names"]] * len(boxes[-1])
-    return {"rgb": torch.cat(rgb), "depth": torch.cat(dep), "boxes": boxes, "valid": valid, "names": names}
+        raw.append((lab["boxes"][ts].flatten(0, 1), lab["box_valid"][ts].flatten(0, 1), lab["box_names"]))
+    vocab = sorted({n for _, _, names in raw for n in names})
+    grouped = [layout.group_boxes(b, v, names, vocab)[1:] for b, v, names in raw]
+    m = max(gb.shape[-2] for gb, _ in grouped)
+    pad = lambda x: torch.cat([x, x.new_zeros(*x.shape[:2], m - x.shape[2], *x.shape[3:])], 2)  # noqa: E731
+    present = [torch.tensor(sorted({vocab.index(n) for n in names})) for _, _, names in raw]
+    return {"rgb": torch.cat(rgb), "depth": torch.cat(dep), "vocab": vocab,
+            "boxes": torch.cat([pad(gb) for gb, _ in grouped]), "valid": torch.cat([pad(gv) for _, gv in grouped]),
+            "present": [p for p, (b, _, _) in zip(present, raw) for _ in range(len(b))]}
 
 
 def _float_frames(rgb: torch.Tensor, device) -> torch.Tensor:
@@ -468,69 +469,52 @@ def train_depth(tc: TrainConfig, cfg, train: dict, test: dict, device, log: RunL
     return model, {"model": m, **base}
 
 
-def phrase_rows(fs: dict) -> dict:
-    """LGOL rows: one per (frame, distinct phrase) with all boxes of that phrase; a phrase absent from a view is a
-    negative row (the localiser must then say nothing)."""
-    vocab: dict[str, int] = {}
-    frame, phrase, boxes, valid = [], [], [], []
-    n = 0
-    for b, v in zip(fs["boxes"], fs["valid"]):
-        names = fs["names"][n]
-        ps, gb, gv = layout.group_boxes(b, v, names)                      # (t, P, M, 4), (t, P, M)
-        t, P, M = gv.shape
-        for p_i, p in enumerate(ps):
-            frame.append(torch.arange(n, n + t))
-            phrase.append(torch.full((t,), vocab.setdefault(p, len(vocab))))
-            boxes.append(_pad_instances(gb[:, p_i], 4))
-            valid.append(_pad_instances(gv[:, p_i], 4))
-        n += t
-    return {"frame": torch.cat(frame), "phrase": torch.cat(phrase), "boxes": torch.cat(boxes),
-            "valid": torch.cat(valid), "vocab": list(vocab)}
-
-
-def _pad_instances(x: torch.Tensor, m: int) -> torch.Tensor:
-    """Pads dim 1 (instances of a phrase) to m with zeros / False."""
-    return torch.cat([x, x.new_zeros(x.shape[0], m - x.shape[1], *x.shape[2:])], 1)
-
-
-def train_layout(tc: TrainConfig, cfg, train: dict, test: dict, device, log: RunLog):
+def train_layout(tc: TrainConfig, cfg, train: dict, test: dict, device, log: RunLog, phrases: int = 8):
+    """Each row is one frame with `phrases` phrases: every phrase its scene holds, the rest drawn from the
+    vocabulary (negatives when absent) — the trunk runs once a frame, and the localiser's cross-phrase loss can
+    tell the objects of one scene apart."""
     model = layout.Localiser(cfg).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4)
-    rows = phrase_rows(train)
-    tok, msk = text_features(rows["vocab"], backend=tc.text_backend)
+    opt = torch.optim.AdamW(model.parameters(), lr=4e-3, weight_decay=1e-4)
+    tok, msk = text_features(train["vocab"], backend=tc.text_backend)
     g = torch.Generator().manual_seed(tc.seed + 1)
+    n = len(train["rgb"])
 
     def step(i):
-        r = torch.randint(len(rows["frame"]), (tc.perception_batch,), generator=g)
-        p = rows["phrase"][r]
-        return layout.train_step(model, opt, _float_frames(train["rgb"][rows["frame"][r]], device), tok[p].to(device),
-                                 msk[p].to(device), rows["boxes"][r].to(device), rows["valid"][r].to(device))
+        f = torch.randint(n, (tc.perception_batch,), generator=g)
+        ph = torch.randint(len(train["vocab"]), (len(f), phrases), generator=g)
+        for b, fi in enumerate(f.tolist()):
+            have = train["present"][fi][:phrases]
+            ph[b, :len(have)] = have
+        return layout.train_step(model, opt, _float_frames(train["rgb"][f], device), tok[ph].to(device),
+                                 msk[ph].to(device), train["boxes"][f[:, None], ph].to(device),
+                                 train["valid"][f[:, None], ph].to(device))
     fit("layout", opt, tc.layout_steps, step, log)
     return model.eval(), layout_figures(model, test, tc, device)
 
 
 @torch.no_grad()
 def layout_figures(model, test: dict, tc: TrainConfig, device) -> dict:
-    """Recall / precision at IoU ≥ 0.5, threshold 0.35: the gripper apart from the named objects."""
-    rows = phrase_rows(test)
-    tok, msk = text_features(rows["vocab"], backend=tc.text_backend)
+    """Recall / precision at IoU ≥ 0.5, threshold 0.35, over (frame, phrase of its scene) rows — what the composer
+    asks for — the gripper apart from the named objects."""
+    tok, msk = text_features(test["vocab"], backend=tc.text_backend)
+    frame = torch.cat([torch.full((len(p),), i) for i, p in enumerate(test["present"])])
+    phrase = torch.cat(test["present"])
     pb, ps = [], []
-    for i in range(0, len(rows["frame"]), 128):
-        r = slice(i, i + 128)
-        p = rows["phrase"][r]
-        b, s = model.detect(_float_frames(test["rgb"][rows["frame"][r]], device), tok[p].to(device),
-                            msk[p].to(device), max_boxes=tc.boxes_per_phrase)
+    for i in range(0, len(frame), 128):
+        f, p = frame[i:i + 128], phrase[i:i + 128]
+        b, s = model.detect(_float_frames(test["rgb"][f], device), tok[p].to(device), msk[p].to(device),
+                            max_boxes=tc.boxes_per_phrase)
         pb.append(b.cpu())
         ps.append(s.cpu())
     pb, ps = torch.cat(pb), torch.cat(ps)
-    grip = rows["phrase"] == rows["vocab"].index("gripper") if "gripper" in rows["vocab"] else \
-        torch.zeros_like(rows["phrase"], dtype=torch.bool)
+    gb, gv = test["boxes"][frame, phrase], test["valid"][frame, phrase]
+    grip = phrase == test["vocab"].index("gripper")
     out = {}
     for name, sel in (("objects", ~grip), ("gripper", grip)):
         if bool(sel.any()):
-            out[name] = layout.box_metrics(pb[sel], ps[sel], rows["boxes"][sel], rows["valid"][sel])
+            r = layout.box_metrics(pb[sel], ps[sel], gb[sel], gv[sel])
+            out[name] = {k: round(float(v), 4) for k, v in r.items()}
     return out
-
 
 
 # ---------------------------------------------------------------------------------------------------------------

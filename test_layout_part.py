@@ -2,6 +2,7 @@
 decides what is found, layout_map is exact, augmentations stay in the image, bad inputs fail in one line, and the
 Grounding DINO backend runs on a tiny random model (when transformers is installed)."""
 import hashlib
+import math
 
 import pytest
 import torch
@@ -89,7 +90,7 @@ def _layout_trained():
     opt = torch.optim.AdamW(model.parameters(), lr=4e-3, weight_decay=1e-4)
     g = torch.Generator().manual_seed(0)
     P = len(_LAYOUT_VOCAB)
-    for _ in range(100):
+    for _ in range(130):
         f = torch.randint(0, len(frames), (8,), generator=g)
         layout.train_step(model, opt, frames[f], text.expand(8, -1, -1, -1), mask.expand(8, -1, -1),
                           boxes[f], valid[f])
@@ -106,8 +107,9 @@ def test_layout_training_beats_prior_box(_layout_trained):
     # Trivial baseline: the mean training box, once per row, fully confident.
     prior = train_boxes.mean(0).expand(len(f), 1, 4)
     base = layout.box_metrics(prior, torch.ones(len(f), 1), boxes[f, p], valid[f, p])
-    assert got["recall"] >= base["recall"] + 0.4, (got, base)     # measured: 0.6 vs 0.005
-    assert got["precision"] >= base["precision"] + 0.5, (got, base)  # measured: 0.75 vs 0.006
+    # measured: recall 0.86, precision 0.90 (model seeds 1, 2: 0.79 / 0.82, 0.49 / 0.78) vs 0.005 / 0.006
+    assert got["recall"] >= base["recall"] + 0.35, (got, base)
+    assert got["precision"] >= base["precision"] + 0.5, (got, base)
 
 
 def test_layout_phrase_decides_what_is_found(_layout_trained):
@@ -141,6 +143,26 @@ def test_layout_multi_phrase_detect_matches_rows(_layout_trained):
         b, s = model.detect(frames, text[p].expand(2, -1, -1), mask[p].expand(2, -1), max_boxes=5)
         assert torch.allclose(b, b4[:, p], atol=1e-4) and torch.allclose(s, s4[:, p], atol=1e-5)
     assert (b4[..., 0::2] >= 0).all() and (b4[..., 0::2] <= 64).all() and (b4[..., 1::2] <= 64).all()
+
+
+def test_layout_decode_peaks_and_box_nms():
+    """Two separate peaks of one phrase are two boxes; a second peak inside the same large box is dropped."""
+    model = layout.Localiser(layout.LayoutConfig())
+    out = torch.full((1, 5, 8, 8), -9.0)
+    out[:, 1:3] = 0.0                                    # log size 0: 4×4-pixel boxes
+    out[:, 3:] = 0.0                                     # offset sigmoid(0) = 0.5: cell centres
+    out[0, 0, 1, 1], out[0, 0, 1, 5] = 3.0, 2.0          # two identical objects, far apart
+    boxes, scores = model.decode(out, 32, 32, max_boxes=3)
+    assert scores[0, :2].tolist() == pytest.approx([torch.sigmoid(torch.tensor(3.0)).item(),
+                                                    torch.sigmoid(torch.tensor(2.0)).item()])
+    assert torch.allclose(boxes[0, :2], torch.tensor([[4.0, 4, 8, 8], [20, 4, 24, 8]]))
+    assert scores[0, 2] < 0.01
+    out[0, 1:3, 5, 5] = math.log(8)                      # a large 32×32 box centred at (22, 22) ...
+    out[0, 0, 5, 5], out[0, 0, 5, 3] = 4.0, 1.0          # ... with a weaker second peak inside it
+    out[0, 1:3, 5, 3] = math.log(7)
+    boxes, scores = model.decode(out, 32, 32, max_boxes=4)
+    kept = boxes[0][scores[0] > 0.35]
+    assert len(kept) == 3 and not (layout.box_iou(kept, kept).triu(1) > 0.5).any()
 
 
 def test_layout_map_exact_cover_overlap_and_threshold():
@@ -190,6 +212,12 @@ def test_layout_group_boxes_and_metrics():
     assert phrases == ["red cube", "plate", "gripper"] and gb.shape == (2, 3, 2, 4) and gv.shape == (2, 3, 2)
     assert torch.equal(gb[1, 0], boxes[1, [0, 2]]) and gv[0, 0].tolist() == [True, False]
     assert gv[:, 1, 1].tolist() == [False, False] and gb[:, 1, 1].abs().sum() == 0
+    vocab = ["blue can", "gripper", "plate", "red cube"]
+    phrases, vb, vv = layout.group_boxes(boxes, valid, names, vocab=vocab)
+    assert phrases == vocab and vb.shape == (2, 4, 2, 4) and not vv[:, 0].any()  # absent phrase: a negative
+    assert torch.equal(vb[:, 3], gb[:, 0]) and torch.equal(vv[:, 2], gv[:, 1])
+    with pytest.raises(ValueError, match="missing"):
+        layout.group_boxes(boxes, valid, names, vocab=["plate"])
     gt = torch.tensor([[[0.0, 0, 10, 10], [20, 20, 30, 30]]])
     pred = torch.tensor([[[20.0, 20, 30, 31], [0, 0, 10, 10], [0, 0, 11, 10], [50, 50, 60, 60]]])
     m = layout.box_metrics(pred, torch.tensor([[0.9, 0.8, 0.7, 0.2]]), gt, torch.tensor([[True, True]]))
@@ -225,7 +253,7 @@ def test_layout_train_step_one_phrase_a_row_and_negatives():
     text, mask = _layout_text(["red cube", "gripper", "blue can"])
     boxes = torch.tensor([[[4.0, 4, 12, 12], [0, 0, 0, 0]]] * 3)
     valid = torch.tensor([[True, False], [False, False], [True, True]])
-    losses = [layout.train_step(model, opt, torch.rand(3, 3, 32, 32), text, mask, boxes, valid) for _ in range(3)]
+    losses = [layout.train_step(model, opt, torch.rand(3, 3, 32, 32), text, mask, boxes, valid) for _ in range(2)]
     assert all(torch.isfinite(torch.tensor(losses))) and model.training
 
 

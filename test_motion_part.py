@@ -50,7 +50,8 @@ def _motion_toy_batch(B, gen, size=64, speed=1.0, wrong=False):
         fits = [i for i, (ex, ey) in enumerate(end) if 0 <= ex <= size - 10 and 0 <= ey <= size - 10]
         d = fits[int(torch.randint(len(fits), (1,), generator=gen))]   # the square stays in the image
         layout[b, 0, y:y + 10, x:x + 10] = 1.0
-        said = (d + 1 + int(torch.randint(3, (1,), generator=gen))) % 4 if wrong else d
+        other = (d + 1 + int(torch.randint(3, (1,), generator=gen))) % 4    # drawn always: same scenes either way
+        said = other if wrong else d
         texts.append(f"move the {names[k]} block {dirs[said]}")
         on = (torch.tensor([x, y]) + 10 * torch.rand(28, 2, generator=gen)) / size
         start = torch.cat([grid, on])                                          # (N, 2)
@@ -89,6 +90,8 @@ def test_motion_shapes_and_normalisation():
     assert torch.equal(tr[:, :, 0], pts)
     out = model(b["frames"], b["text"], b["text_mask"], b["layout"], pts, mask_ratio=0.5)
     assert out["masked"].sum(1).tolist() == [out["masked"].shape[1] // 2] * 3
+    _, parts = motion.track_loss(out, out["tracks"].detach(), torch.ones(3, 20, cfg.horizon, dtype=torch.bool), cfg)
+    assert parts["track"] == 0 and parts["recon"] > 0
     px = torch.tensor([[0.0, 0.0], [63.5, 10.25], [128.0, 96.0]])
     assert torch.allclose(motion.to_pixels(motion.to_normalised(px, (96, 128)), (96, 128)), px)
     assert torch.allclose(motion.to_normalised(px, (96, 128))[2], torch.tensor([1.0, 1.0]))
@@ -200,23 +203,18 @@ def test_motion_action_free_data_path():
     assert isinstance(motion.train_step(model, motion.make_optimizer(model), batch), float)
 
 
-def test_motion_short_training_beats_still():
+def test_motion_short_training_beats_still_and_reads_the_instruction():
     torch.manual_seed(0)
-    cfg = motion.MotionConfig.cpu()
-    model = motion.TrackTransformer(cfg)
+    model = motion.TrackTransformer(motion.MotionConfig.cpu())
     opt = motion.make_optimizer(model)
     g = torch.Generator().manual_seed(0)
-    for _ in range(150):
+    for _ in range(80):
         motion.train_step(model, opt, _motion_toy_batch(16, g), g)
-    test = _motion_toy_batch(64, torch.Generator().manual_seed(123))
-    pts = motion.sample_points(test["layout"], 16, generator=g)
-    idx = ((pts * 64).long().clamp(max=63) * torch.tensor([1, 64])).sum(-1)
-    # Ground truth for the sampled points: they move with the named square when they start on it.
-    inside = test["layout"].flatten(1).gather(1, idx) > 0
-    gt_dir = test["tracks"][:, -1, 1] - test["tracks"][:, -1, 0]                 # per-sample step of the square
-    gt = pts[:, :, None] + inside[..., None, None] * gt_dir[:, None, None] * torch.arange(16.0)[:, None]
-    vis = torch.ones(gt.shape[:3], dtype=torch.bool)
-    pred = model.predict(test["frames"], test["text"], test["text_mask"], test["layout"], pts)
-    ade, _ = motion.ade_fde(pred, gt, vis, (64, 64))
-    still, _ = motion.ade_fde(motion.still_tracks(gt), gt, vis, (64, 64))
-    assert ade < 0.7 * still, (ade, still)
+    ade = {}
+    for wrong in (False, True):
+        test = _motion_toy_batch(64, torch.Generator().manual_seed(123), wrong=wrong)   # same scenes and motion
+        pred = model.predict(test["frames"], test["text"], test["text_mask"], test["layout"], test["tracks"][:, :, 0])
+        ade[wrong] = motion.ade_fde(pred, test["tracks"], test["vis"], (64, 64))[0]
+    still = motion.ade_fde(motion.still_tracks(test["tracks"]), test["tracks"], test["vis"], (64, 64))[0]
+    assert ade[False] < 0.5 * still, (ade, still)
+    assert ade[True] > 2 * ade[False], (ade, still)        # the direction comes from the words alone

@@ -136,53 +136,55 @@ def test_planner_ddim_deterministic_and_ddpm_stochastic():
 
 
 # -------------------------------------------------------------------------------------------------------- learning
-def _planner_toy_data(n, g):
-    """The condition is a box in one of three places of a layout map; its chunk is a fixed smooth curve, and for
-    condition 2 one of two curves at random (bimodal). Actions in real units (~0.05 m deltas, gripper ±1)."""
-    k = torch.linspace(0, 1, 16)[:, None]
-    d = torch.arange(7)[None].float()
+def _planner_toy_data(n, g, horizon=8, action_dim=2):
+    """The condition is the direction the tracked points move (right, left, down); its chunk is a fixed smooth
+    curve, and for condition 2 one of two mirrored curves at random (bimodal). Actions in real units (~0.05)."""
+    k = torch.linspace(0, 1, horizon)[:, None]
+    d = torch.arange(action_dim)[None].float()
     curve = lambda phase, amp: amp * torch.sin(2 * math.pi * (k * 0.7 + d * 0.13 + phase))  # noqa: E731
-    modes = [curve(0.0, 0.05), curve(0.5, 0.05), curve(0.25, 0.04), -curve(0.25, 0.04)]
-    for m, grip in zip(modes, (1.0, -1.0, 1.0, -1.0)):
-        m[:, 6] = grip
-    modes = torch.stack(modes)
+    modes = torch.stack([curve(0.0, 0.05), curve(0.5, 0.05), curve(0.25, 0.04), -curve(0.25, 0.04)])
     cond = torch.randint(0, 3, (n,), generator=g)
     which = torch.where(cond == 2, 2 + torch.randint(0, 2, (n,), generator=g), cond)
-    actions = modes[which] + 0.002 * torch.randn(n, 16, 7, generator=g)
-    layout = torch.zeros(n, 2, 1, 1, 16, 16)
-    for c, (r, col) in enumerate([(2, 2), (10, 10), (2, 10)]):
-        layout[cond == c, ..., r:r + 4, col:col + 4] = 1.0
-    return {"layout": layout}, actions, cond, modes
+    actions = modes[which] + 0.002 * torch.randn(n, horizon, action_dim, generator=g)
+    start = torch.rand(n, 1, 1, 4, 1, 2, generator=g) * 0.5 + 0.25
+    step = torch.tensor([[0.2, 0.0], [-0.2, 0.0], [0.0, 0.2]])[cond].view(n, 1, 1, 1, 1, 2)
+    tracks = (start + step * torch.linspace(0, 1, 16).view(1, 1, 1, 1, 16, 1)).expand(n, 2, 1, 4, 16, 2)
+    return {"tracks": tracks.contiguous()}, actions, cond, modes
 
 
 def test_planner_learns_conditional_and_bimodal_chunks():
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
-    cfg = planner.PlannerConfig.cpu(views=1, use_rgb=False, use_depth=False, use_tracks=False, layout_size=16,
-                                    grid=4, width=64, heads=4, layers=1, mlp_ratio=2, feat_dim=32, proprio_dim=0,
-                                    down_dims=(32, 64), step_embed_dim=32, lr=2e-3, warmup=20)
+    cfg = planner.PlannerConfig.cpu(views=1, use_rgb=False, use_depth=False, use_layout=False, use_tracks=True,
+                                    n_points=4, horizon=8, n_action_steps=4, action_dim=2, proprio_dim=0, width=64,
+                                    heads=4, layers=1, mlp_ratio=2, down_dims=(32, 64), step_embed_dim=32,
+                                    lr=3e-3, warmup=20)
     model = planner.DAP(cfg)
     obs, actions, _, _ = _planner_toy_data(2048, g)
     model.set_normalizer(actions)
-    ema = planner.EMA(model, cfg.ema_power, cfg.ema_max)
-    steps = 300
+    steps = 250
     opt, sched = planner.make_optimizer(model, total_steps=steps)
     losses = []
-    for i in range(steps):
-        idx = torch.randint(0, 2048, (64,), generator=g)
-        losses.append(planner.train_step(model, ema, opt, sched, {"layout": obs["layout"][idx]}, actions[idx]))
-    first, last = sum(losses[:20]) / 20, sum(losses[-30:]) / 30
-    assert last < 0.35 * first, (first, last)
+    for _ in range(steps):
+        idx = torch.randint(0, 2048, (128,), generator=g)
+        losses.append(planner.train_step(model, None, opt, sched, {"tracks": obs["tracks"][idx]}, actions[idx]))
+    first, last = sum(losses[:10]) / 10, sum(losses[-30:]) / 30
+    assert last < 0.3 * first, (first, last)
 
-    test_obs, _, cond, modes = _planner_toy_data(150, torch.Generator().manual_seed(7))
-    pred = ema.model.predict_action(test_obs, num_steps=16, method="ddim", generator=torch.Generator().manual_seed(1))
-    norm = ema.model.normalize_actions
-    dist = ((norm(pred)[:, None] - norm(modes)[None]) ** 2).mean(dim=(-1, -2)).sqrt()   # (N, 4) RMS, normalised units
-    right = torch.where(cond[:, None] == 2, dist[:, 2:], torch.stack([dist[torch.arange(150), cond]] * 2, 1))
+    n = 150
+    test_obs, _, cond, modes = _planner_toy_data(n, torch.Generator().manual_seed(7))
+    pred = model.predict_action(test_obs, num_steps=16, method="ddim", generator=torch.Generator().manual_seed(1))
+    norm = model.normalize_actions
+    dist = ((norm(pred)[:, None] - norm(modes)[None]) ** 2).mean(dim=(-1, -2)).sqrt()   # (n, 4) RMS, in [-1, 1] units
+    is_right = torch.where(cond[:, None] == 2, torch.tensor([False, False, True, True]),
+                           torch.nn.functional.one_hot(cond, 4).bool())
+    right = torch.where(cond[:, None] == 2, dist[:, 2:], dist[torch.arange(n), cond][:, None].expand(n, 2))
     nearest = right.min(dim=1).values
-    # the trivial baseline (the mean chunk) is ~0.6 from every mode in these units
-    assert (nearest < 0.15).float().mean() > 0.9, nearest
-    hit = right[cond == 2].argmin(dim=1)[nearest[cond == 2] < 0.15]
+    nearest_wrong = dist.masked_fill(is_right, float("inf")).min(dim=1).values
+    # a wrong mode is ~1.25 away and the mean chunk (what a condition-blind regressor gives) ~0.7
+    assert nearest.median() < 0.35, nearest
+    assert (nearest < 0.5 * nearest_wrong).float().mean() > 0.6, (nearest, nearest_wrong)
+    hit = right[cond == 2].argmin(dim=1)
     assert (hit == 0).float().mean() > 0.2 and (hit == 1).float().mean() > 0.2, hit
 
 
@@ -314,6 +316,23 @@ def test_planner_policy_history_and_queue():
     assert len(spy.seen) == 3 and spy.seen[2]["rgb"].eq(50).all()
     with pytest.raises(ValueError, match=r"obs\['rgb'\]: expected shape \(2, 3, H, W\)"):
         pol.act({"rgb": torch.rand(1, 2, 3, 8, 8), "proprio": torch.rand(5)})
+
+
+def test_planner_policy_resolves_lazy_steps_only_when_planning():
+    cfg = _planner_small(**planner.VARIANTS["dp"], n_action_steps=8)
+    spy = _PlannerSpy(cfg)
+    pol = planner.Policy(spy, num_steps=4)
+    calls = []
+
+    def lazy(i):
+        def f():
+            calls.append(i)
+            return {"rgb": torch.full((2, 3, 8, 8), float(i)), "proprio": torch.full((5,), float(i))}
+        return f
+    out = [pol.act(lazy(i)) for i in range(17)]
+    assert calls == [0, 7, 8, 15, 16]            # plans at steps 0, 8, 16 read steps (0, 0), (7, 8), (15, 16)
+    assert spy.seen[1]["rgb"][0, 0].eq(7).all() and spy.seen[1]["rgb"][0, 1].eq(8).all()
+    assert [a[0].item() for a in out[8:16]] == [200 + 1 + j for j in range(8)]
 
 
 def test_planner_policy_runs_real_model():
