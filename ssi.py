@@ -241,7 +241,8 @@ class TrainConfig:
     robot: str = "panda"
     tasks: int | None = None        # first N tasks of the suite (None: all ten)
     demos: int = 10                 # demonstrations per task for the planner (the paper's 10-demo setting)
-    perception_demos: int = 50      # labelled videos per task for depth / layout / motion (action-free; ATM: 45/50)
+    perception_demos: int = 20      # labelled videos per task for depth / layout / motion (action-free; ATM uses
+                                    # 45 of 50: 20 keeps the default run inside 45 minutes on 2 cores)
     held_out: int = 5               # of those, per task, kept out of perception training for its figures
     variant: str = "ssi"
     preset: str = "cpu"
@@ -611,12 +612,14 @@ def motion_figures(model, test: dict, tc: TrainConfig, device) -> dict:
 # boxes (not maps) so the paper's box augmentations can act on it per batch; RGB at the planner's input size.
 
 @torch.no_grad()
-def build_ssi_cache(composer: PerceptionComposer, files: list[tuple[str, int]], suite: str, pcfg, device,
+def build_ssi_cache(composer: PerceptionComposer | None, files: list[tuple[str, int]], suite: str, pcfg, device,
                     seed: int) -> dict:
+    """composer None: a planner that reads no SSI signal (the dp variant) gets RGB, proprio and actions only."""
     from tqdm import tqdm
     import torch.nn.functional as F
     g = torch.Generator().manual_seed(seed + 4)
-    parts = {k: [] for k in ("rgb", "depth", "boxes", "scores", "tracks", "proprio", "actions")}
+    keys = ("rgb", "proprio", "actions") + (("depth", "boxes", "scores", "tracks") if composer else ())
+    parts = {k: [] for k in keys}
     lengths = []
     for path, task in tqdm(files, desc="SSI cache", unit="ep"):
         ep = load_file(path, "episode")
@@ -625,9 +628,11 @@ def build_ssi_cache(composer: PerceptionComposer, files: list[tuple[str, int]], 
         for i in range(0, len(rgb), 32):
             x = _float_frames(rgb[i:i + 32], device)                        # (b, V, 3, H, W)
             b = len(x)
-            out = composer(x, [ep["instruction"]] * b, [phrases] * b, generator=g)
             small = F.interpolate(x.flatten(0, 1), size=(pcfg.image_size,) * 2, mode="bilinear", antialias=True)
             parts["rgb"].append(small.mul(255).round().to(torch.uint8).view(b, *x.shape[1:3], *small.shape[-2:]).cpu())
+            if composer is None:
+                continue
+            out = composer(x, [ep["instruction"]] * b, [phrases] * b, generator=g)
             parts["depth"].append(out["depth"].half().cpu())
             parts["boxes"].append(out["boxes"].cpu())
             parts["scores"].append(out["scores"].cpu())
@@ -635,9 +640,10 @@ def build_ssi_cache(composer: PerceptionComposer, files: list[tuple[str, int]], 
         parts["proprio"].append(ep["proprio"])
         parts["actions"].append(ep["actions"])
         lengths.append(len(rgb))
-    k = max(b.shape[2] for b in parts["boxes"])                             # tasks name different numbers of objects
-    parts["boxes"] = [torch.cat([b, b.new_zeros(*b.shape[:2], k - b.shape[2], 4)], 2) for b in parts["boxes"]]
-    parts["scores"] = [torch.cat([s, s.new_zeros(*s.shape[:2], k - s.shape[2])], 2) for s in parts["scores"]]
+    if composer is not None:                                                # tasks name different numbers of objects
+        k = max(b.shape[2] for b in parts["boxes"])
+        parts["boxes"] = [torch.cat([b, b.new_zeros(*b.shape[:2], k - b.shape[2], 4)], 2) for b in parts["boxes"]]
+        parts["scores"] = [torch.cat([s, s.new_zeros(*s.shape[:2], k - s.shape[2])], 2) for s in parts["scores"]]
     cache = {key: torch.cat(v) for key, v in parts.items()}
     cache["length"] = torch.tensor(lengths)
     cache["start"] = torch.cumsum(cache["length"], 0) - cache["length"]
@@ -689,19 +695,22 @@ def planner_batch(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig, g: torc
     a = cache["actions"][start[:, None] + raw.clamp(0, None).minimum(length[:, None] - 1)].clone()
     past = raw >= length[:, None]
     a[..., :6] = a[..., :6].masked_fill(past[..., None], 0.0)
-    rgb, dep = cache["rgb"][o], cache["depth"][o]
-    boxes, scores, tracks = cache["boxes"][o].clone(), cache["scores"][o].clone(), cache["tracks"][o].float()
-    rgb = rgb.float() / 255
+    rgb = cache["rgb"][o].float() / 255
+    dep, boxes, scores, tracks = None, None, None, None
+    if "depth" in cache:
+        dep, tracks = cache["depth"][o], cache["tracks"][o].float()
+        boxes, scores = cache["boxes"][o].clone(), cache["scores"][o].clone()
     if augment:
         B, V = len(idx), cache["rgb"].shape[1]
         shift = (torch.rand(B, 1, V, 2, generator=g) * 2 - 1) * tc.shift           # one shift per sample and view
         per = shift.expand(B, To, V, 2).reshape(-1, 2)
         rgb = shift_images(rgb.flatten(0, 2), per).view_as(rgb)
-        dep = shift_images(dep.flatten(0, 2).float(), per).view(dep.shape)
-        S = cache["image_size"]
-        boxes = (boxes + (shift * S).repeat(1, 1, 1, 2)[:, :, :, None, :]).clamp(0, S)
-        boxes, scores = layout.augment_boxes(boxes, scores, S, S, generator=g)
-        tracks = tracks + shift[:, :, :, None, None]
+        if dep is not None:
+            dep = shift_images(dep.flatten(0, 2).float(), per).view(dep.shape)
+            S = cache["image_size"]
+            boxes = (boxes + (shift * S).repeat(1, 1, 1, 2)[:, :, :, None, :]).clamp(0, S)
+            boxes, scores = layout.augment_boxes(boxes, scores, S, S, generator=g)
+            tracks = tracks + shift[:, :, :, None, None]
         gain = 1 + (torch.rand(B, 1, V, 1, 1, 1, generator=g) * 2 - 1) * 0.2        # brightness jitter
         rgb = (rgb * gain).clamp(0, 1)
     obs = planner_obs(rgb, dep, boxes, scores, tracks, cache["proprio"][o], pcfg, cache["image_size"])
@@ -874,10 +883,11 @@ def cmd_train(a) -> int:
     barrier()
     if "planner" in stages:
         pcfg = cfgs["planner"]
-        cache_path = os.path.join(perception_dir(tc, len(tasks)),
-                                  f"ssi-{sampling_of(tc.variant)}-d{tc.demos}-s{tc.seed}-{pcfg.image_size}.pt")
+        reads_ssi = pcfg.use_depth or pcfg.use_layout or pcfg.use_tracks
+        cache_path = os.path.join(perception_dir(tc, len(tasks)), f"ssi-{sampling_of(tc.variant) if reads_ssi else 'rgb'}"
+                                                                  f"-d{tc.demos}-s{tc.seed}-{pcfg.image_size}.pt")
         if rank == 0 and not os.path.exists(cache_path):
-            composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device)
+            composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if reads_ssi else None
             atomic_save(build_ssi_cache(composer, demo_files(data, tc.suite, tasks, tc.demos), tc.suite, pcfg,
                                         device, tc.seed), cache_path)
         barrier()
@@ -904,8 +914,10 @@ def perceive(composer: PerceptionComposer, obs: dict, phrases: list[str], pcfg, 
     """One env observation → (the planner's obs step without (B, To) dims, the raw SSI for drawing)."""
     import torch.nn.functional as F
     x = _float_frames(obs["rgb"][None], device)                             # (1, V, 3, H, W)
-    ssi = composer(x, [obs["instruction"]], [phrases], generator=g)
     rgb = F.interpolate(x[0], size=(pcfg.image_size,) * 2, mode="bilinear", antialias=True)
+    if not (pcfg.use_depth or pcfg.use_layout or pcfg.use_tracks):         # dp reads RGB + proprio only
+        return planner_obs(rgb, None, None, None, None, obs["proprio"].to(device), pcfg, x.shape[-1]), {}
+    ssi = composer(x, [obs["instruction"]], [phrases], generator=g)
     step = planner_obs(rgb, ssi["depth"][0], ssi["boxes"][0], ssi["scores"][0], ssi["tracks"][0],
                        obs["proprio"].to(device), pcfg, x.shape[-1])
     return step, {k: v[0].cpu() for k, v in ssi.items()}
@@ -1232,7 +1244,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--data", default="data", help="where demonstrations are kept")
     q.add_argument("--batch", type=_positive, default=None, help="planner batch size (default 64)")
     q.add_argument("--perception-demos", type=_positive, default=None,
-                   help="labelled videos per task for depth/layout/motion (default 50)")
+                   help="labelled videos per task for depth/layout/motion (default 20)")
     q.add_argument("--perception-steps", type=_positive, default=None,
                    help="training steps of each perception module (default: the config's)")
 

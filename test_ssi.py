@@ -1,0 +1,1569 @@
+"""SSI-Policy tests: one file, one section per module (sim, labels, depth, layout, motion, planner, ssi)."""
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported anywhere
+import hashlib
+import io
+import json
+import math
+import random
+import subprocess
+import sys
+import tempfile
+
+import cv2
+import mujoco
+import pytest
+import torch
+import torch.nn.functional as F
+
+import depth
+import layout
+import motion
+import planner
+import sim
+import ssi
+
+
+# ==============================================================================================================
+# sim
+
+# Tests of sim.py core: tasks, expert, success predicates, IK, input checks, recording.
+
+
+def _sim_run_expert(env, seed):
+    env.reset(seed=seed)
+    while True:
+        _, _, terminated, truncated, info = env.step(env.expert_action())
+        if terminated or truncated:
+            return info["success"]
+
+
+def _sim_place(env, key, xyz, yaw=0.0):
+    """Hand-place a free object and recompute contacts."""
+    m, d = env.model, env.data
+    adr = int(m.jnt_qposadr[m.body_jntadr[env._body[key]]])
+    d.qpos[adr:adr + 7] = list(xyz) + [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+    sim.mujoco.mj_forward(m, d)
+
+
+def test_sim_suites_shape():
+    assert list(sim.SUITES) == ["spatial", "object", "goal", "long"]
+    for suite, tasks in sim.SUITES.items():
+        assert len(tasks) == 10 and len({t.name for t in tasks}) == 10
+        for t in tasks:
+            assert t.instruction and t.objects and all(isinstance(o, str) for o in t.objects)
+    # spatial tasks differ only by the relation in the instruction
+    assert len({t.instruction for t in sim.SUITES["spatial"]}) == 10
+    assert {"panda", "arx5"} <= set(sim.ROBOTS) and len(sim.ROBOTS) >= 7
+
+
+@pytest.mark.parametrize("suite", list(sim.SUITES))
+def test_sim_expert_solves_every_task_panda(suite):
+    for i in range(10):
+        env = sim.make_env(suite, i, "panda", render=False)
+        assert _sim_run_expert(env, seed=1000 + i), f"{suite}/{env.task.name}"
+
+
+def test_sim_expert_arx5_and_other_arms():
+    cases = [("arx5", "spatial", 3), ("arx5", "object", 5), ("arx5", "goal", 6), ("arx5", "long", 0),
+             ("ur5", "goal", 1), ("hand", "goal", 0)]
+    for robot, suite, i in cases:
+        assert _sim_run_expert(sim.make_env(suite, i, robot, render=False), seed=7), (robot, suite, i)
+
+
+def test_sim_predicates_hand_placed():
+    env = sim.make_env("goal", 1, "panda", render=False)
+    env.reset(seed=0)
+    plate, bowl = env._pos("plate"), env._pos("bowl")
+    top = float(plate[2]) + sim.PLATE_H + sim.CUBE_H
+    _sim_place(env, "red_cube", (float(plate[0]), float(plate[1]), top))
+    assert env.success()                                                     # on the plate
+    _sim_place(env, "red_cube", (float(plate[0]) + 0.045, float(plate[1]), top))
+    assert not env.success()                                                 # 4.5 cm off centre
+    _sim_place(env, "red_cube", (float(plate[0]), float(plate[1]), top + 0.05))
+    assert not env.success()                                                 # above but not touching
+    env2 = sim.make_env("goal", 2, "panda", render=False)                    # green cube in the bowl
+    env2.reset(seed=0)
+    b = env2._pos("bowl")
+    _sim_place(env2, "green_cube", (float(b[0]), float(b[1]), float(b[2]) - sim.BOWL_H + 0.008 + sim.CUBE_H))
+    assert env2.success()
+    _sim_place(env2, "green_cube", (float(b[0]), float(b[1]) - 0.12, sim.CUBE_H))
+    assert not env2.success()
+    env3 = sim.make_env("goal", 0, "panda", render=False)                    # open the drawer
+    env3.reset(seed=0)
+    assert not env3.success()
+    env3.data.qpos[env3._drawer_adr] = 0.15
+    sim.mujoco.mj_forward(env3.model, env3.data)
+    assert env3.success() and not env3._holds(("closed",), set())
+    env4 = sim.make_env("goal", 4, "panda", render=False)                    # push the plate to the front
+    env4.reset(seed=0)
+    assert not env4.success()
+    _sim_place(env4, "plate", (0.40, -0.15, sim.PLATE_H))
+    assert env4.success()
+
+
+def test_sim_ik_reaches_targets():
+    env = sim.make_env("spatial", 0, "panda", render=False)
+    env.reset(seed=0)
+    p0, R0 = env._tool_pose()
+    q = torch.tensor(env.data.qpos[env._qadr].tolist(), dtype=torch.float64)
+    target, R_t = p0 + torch.tensor([0.06, -0.05, -0.08], dtype=torch.float64), sim._exp(
+        torch.tensor([0.0, 0.0, 0.4], dtype=torch.float64)) @ R0
+    for _ in range(30):
+        q = env._ik(q, target, R_t, 1)
+    p, R = env._tool_pose(env._scratch)
+    assert float((p - target).norm()) < 1e-3 and float(sim._log(R_t @ R.T).norm()) < 1e-3
+    # closed loop through the action interface: within 5 mm after a few steps
+    goal = p0 + torch.tensor([0.08, 0.1, -0.1], dtype=torch.float64)
+    for _ in range(12):
+        p, _ = env._tool_pose()
+        a = torch.zeros(7)
+        a[:3] = ((goal - p) / 0.05).clamp(-1, 1).float()
+        env.step(a)
+    assert float((env._tool_pose()[0] - goal).norm()) < 0.005
+    # full actions move up to 5 cm per step (the servos lag a little: the delta is from the measured pose)
+    env.reset(seed=0)
+    p0, _ = env._tool_pose()
+    for a in [[0, 0, -1, 0, 0, 0, -1]] * 3 + [[0, 0, 0, 0, 0, 0, -1]] * 2:
+        env.step(a)
+    p = env._tool_pose()[0]
+    assert 0.08 < float(p0[2] - p[2]) < 0.15 and float((p - p0)[:2].norm()) < 0.01
+
+
+def test_sim_bad_inputs_one_line():
+    for kwargs, bad in [(dict(suite="nope", task=0), "nope"), (dict(suite="goal", task=99), "99"),
+                        (dict(suite="goal", task="fly"), "fly"), (dict(suite="goal", task=0, robot="r2d2"), "r2d2"),
+                        (dict(suite="goal", task=0, cameras=["top"]), "top")]:
+        with pytest.raises(ValueError) as e:
+            sim.make_env(**kwargs)
+        msg = str(e.value)
+        assert bad in msg and "\n" not in msg and "valid" in msg
+    env = sim.make_env("goal", 1, "panda", render=False)
+    env.reset(seed=0)
+    with pytest.raises(ValueError):
+        env.step([0.0] * 6)
+    with pytest.raises(ValueError):
+        env.step([float("nan"), 0, 0, 0, 0, 0, 0])
+    # out-of-range entries are clipped: 5 acts like 1
+    env.reset(seed=3)
+    env.step([5, 0, 0, 0, 0, 0, -9])
+    p_big = env._tool_pose()[0]
+    env.reset(seed=3)
+    env.step([1, 0, 0, 0, 0, 0, -1])
+    assert float((env._tool_pose()[0] - p_big).norm()) < 1e-6
+
+
+def test_sim_observation_and_recording():
+    env = sim.make_env("object", 2, "panda", image_size=64)
+    obs, info = env.reset(seed=5)
+    assert obs["rgb"].shape == (2, 64, 64, 3) and obs["rgb"].dtype == torch.uint8
+    assert obs["proprio"].shape == (sim.PROPRIO_DIM,) and obs["proprio"].dtype == torch.float32
+    assert obs["rgb"].float().std() > 5 and not info["success"]
+    ep = sim.record_episode(env, seed=5)
+    T = len(ep["rgb"])
+    assert ep["success"] and 30 < T < sim.STEP_LIMITS["object"]
+    assert ep["proprio"].shape == (T, sim.PROPRIO_DIM) and ep["actions"].shape == (T, 7)
+    assert ep["actions"].abs().max() <= 1 and ep["objects"] == env.task.objects
+    frames = sim.decode_rgb(ep)
+    assert frames.shape == (T, 2, 64, 64, 3)
+    obs, _ = env.reset(seed=5)
+    assert torch.equal(frames[0], obs["rgb"])           # lossless and deterministic per seed
+    groups = env.label_groups()
+    assert groups[-1][0] == "gripper" and all(ids for _, ids in groups)
+    assert [g for g, _ in groups][:-1] == [o.phrase for o in env.task.scene]
+    env.close()
+    # the same robot-independent proprio layout on a 6-DoF arm: joints padded with zeros
+    env = sim.make_env("object", 2, "arx5", render=False)
+    obs, _ = env.reset(seed=5)
+    assert obs["proprio"].shape == (sim.PROPRIO_DIM,) and obs["proprio"][-1] == 0
+
+
+def test_sim_record_with_labels():
+    env = sim.make_env("goal", 0, "panda", image_size=48)     # open the drawer: a short episode
+    ep = sim.record_episode(env, seed=2, labels=True)
+    T, lab = len(ep["rgb"]), ep["labels"]
+    names = [g for g, _ in env.label_groups()]
+    assert ep["success"] and lab["box_names"] == names and "drawer" in names
+    assert lab["boxes"].shape == (T, 2, len(names), 4) and lab["box_valid"].shape == (T, 2, len(names))
+    assert sim.decode_depth(ep).shape == (T, 2, 48, 48) and sim.decode_seg(ep).shape == (T, 2, 48, 48)
+    assert lab["body_xpos"].shape == (T, env.model.nbody, 3)
+
+
+def test_sim_unstable_state_ends_episode_with_warning():
+    env = sim.make_env("goal", 1, "panda", render=False)
+    env.reset(seed=0)
+    env.data.qvel[:] = float("nan")                          # a blown-up state
+    with pytest.warns(UserWarning, match="unstable"):
+        _, reward, terminated, truncated, info = env.step([0, 0, 0, 0, 0, 0, -1])
+    assert terminated and not truncated and info["unstable"] and not info["success"] and reward == 0
+
+
+# ==============================================================================================================
+# labels
+
+# Tests of sim's privileged labels: PNG storage, depth, segmentation boxes, exact point tracks.
+
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+_LABELS_XML = """
+<mujoco>
+  <visual><quality shadowsize="0" offsamples="0"/></visual>
+  <worldbody>
+    <light pos="0 0 2" dir="0 0 -1"/>
+    <geom name="table" type="plane" size="1 1 0.05" rgba="0.6 0.5 0.4 1"/>
+    <geom name="spot" type="cylinder" pos="0.05 -0.05 0.001" size="0.02 0.001" rgba="1 0 1 1"/>
+    <camera name="agentview" pos="0.9 0 0.9" xyaxes="0 1 0 -0.7 0 0.7" fovy="45"/>
+    <body name="red" pos="0 0 0.025"><freejoint/>
+      <geom name="red" type="box" size="0.025 0.025 0.025" rgba="1 0 0 1"/></body>
+    <body name="blue" pos="0.1 0.15 0.03"><freejoint/>
+      <geom name="blue" type="box" size="0.03 0.02 0.03" rgba="0 0 1 1"/>
+      <geom name="blue_lid" type="box" pos="0 0 0.035" size="0.01 0.01 0.005" rgba="0 0 .5 1"/></body>
+    <body name="puck" pos="-0.1 -0.15 0.05"><freejoint name="puck"/>
+      <geom name="puck" type="cylinder" size="0.04 0.002" rgba="0 1 0 1"/>
+      <geom name="puck_dot" type="cylinder" pos="0.026 0 0.0025" size="0.012 0.0005" rgba="0 .3 0 1"/></body>
+    <body name="wall" pos="0.3 -0.2 0.25"><joint name="wall_y" type="slide" axis="0 1 0"/>
+      <geom name="wall" type="box" size="0.01 0.06 0.1" rgba="1 1 0 1"/></body>
+    <body name="hand" pos="0 0 0.5">
+      <joint name="hx" type="slide" axis="1 0 0"/><joint name="hy" type="slide" axis="0 1 0"/>
+      <joint name="hz" type="slide" axis="0 0 1"/><joint name="hr" type="hinge" axis="0 0 1"/>
+      <geom name="palm" type="box" size="0.03 0.01 0.01" rgba="0.3 0.3 0.3 1"/>
+      <camera name="eye_in_hand" pos="0 0.05 0" xyaxes="1 0 0 0 1 0" fovy="60"/>
+    </body>
+  </worldbody>
+</mujoco>"""
+
+
+_LABELS_CAMS = ["agentview", "eye_in_hand"]
+
+
+@pytest.fixture(scope="module")
+def _labels_env():
+    model = mujoco.MjModel.from_xml_string(_LABELS_XML)
+    data = mujoco.MjData(model)
+    renderer = mujoco.Renderer(model, 128, 128)
+    gid = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n)  # noqa: E731
+    groups = [("red cube", [gid("red")]), ("blue box", [gid("blue"), gid("blue_lid")]),
+              ("puck", [gid("puck"), gid("puck_dot")]), ("wall", [gid("wall")]), ("gripper", [gid("palm")]),
+              ("nothing", [])]
+    yield model, data, renderer, groups, gid
+    renderer.close()
+
+
+def _labels_set(model, data, puck=(-0.1, -0.15, 0.05), puck_yaw=0.0, wall_y=0.0, hand=(0.0, 0.0, 0.0, 0.0)):
+    """Place the puck (free joint), the wall (slide) and the hand (x, y, z, yaw joints) and run forward kinematics."""
+    qpos = lambda name: model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)]  # noqa: E731
+    mujoco.mj_resetData(model, data)
+    a = qpos("puck")
+    data.qpos[a:a + 3] = puck
+    data.qpos[a + 3:a + 7] = (math.cos(puck_yaw / 2), 0, 0, math.sin(puck_yaw / 2))
+    data.qpos[qpos("wall_y")] = wall_y
+    for name, v in zip(("hx", "hy", "hz", "hr"), hand):
+        data.qpos[qpos(name)] = v
+    mujoco.mj_forward(model, data)
+
+
+def _labels_episode(env, states):
+    model, data, renderer, groups, _ = env
+    steps = []
+    for s in states:
+        _labels_set(model, data, **s)
+        steps.append(sim.frame_labels(model, data, renderer, _LABELS_CAMS, groups)
+                     | sim.pose_labels(model, data, _LABELS_CAMS))
+    return {"labels": sim.stack_labels(steps, model, _LABELS_CAMS, groups)}, steps
+
+
+def _labels_centroid(seg, geoms):
+    """Mean pixel centre (x, y) of the pixels showing any of geoms, and their count."""
+    mask = torch.zeros_like(seg, dtype=torch.bool)
+    for g in geoms:
+        mask |= seg == g
+    i, j = torch.nonzero(mask, as_tuple=True)
+    return torch.stack([j.float().mean() + 0.5, i.float().mean() + 0.5]), int(mask.sum())
+
+
+def test_labels_png_round_trip():
+    g = torch.Generator().manual_seed(0)
+    rgb = torch.randint(0, 256, (37, 53, 3), generator=g, dtype=torch.uint8)
+    assert torch.equal(sim.decode_png(sim.encode_png(rgb)), rgb)
+    depth = torch.randint(0, 65536, (37, 53), generator=g, dtype=torch.int32).to(torch.uint16)
+    back = sim.decode_png(sim.encode_png(depth))
+    assert back.dtype == torch.uint16 and torch.equal(back.int(), depth.int())
+    red = torch.zeros(4, 4, 3, dtype=torch.uint8)
+    red[..., 0] = 255  # the file itself is RGB: an ordinary PNG reader (cv2 gives BGR) sees red
+    assert cv2.imdecode(sim.encode_png(red).numpy(), cv2.IMREAD_UNCHANGED)[0, 0].tolist() == [0, 0, 255]
+    with pytest.raises(ValueError):
+        sim.encode_png(torch.zeros(4, 4, 3))
+
+
+def test_labels_boxes_depth_agree_with_segmentation_and_geometry(_labels_env):
+    model, data, renderer, groups, gid = _labels_env
+    _labels_set(model, data)
+    renderer.update_scene(data, camera="agentview")
+    rgb_before = renderer.render().copy()
+    fl = sim.frame_labels(model, data, renderer, _LABELS_CAMS, groups)
+    renderer.update_scene(data, camera="agentview")
+    rgb_after = renderer.render()
+    assert rgb_after.shape == (128, 128, 3) and (rgb_after == rgb_before).all()  # renderer is back in RGB mode
+    V, K = len(_LABELS_CAMS), len(groups)
+    assert fl["depth"].shape == (V, 128, 128) and fl["seg"].dtype == torch.int64 and fl["boxes"].shape == (V, K, 4)
+    # against renderer's own depth and segmentation modes
+    for v, cam in enumerate(_LABELS_CAMS):
+        renderer.update_scene(data, camera=cam)
+        renderer.enable_depth_rendering()
+        ref_depth = torch.from_numpy(renderer.render())
+        renderer.enable_segmentation_rendering()
+        s = torch.from_numpy(renderer.render()).long()
+        renderer.disable_segmentation_rendering()
+        near = ref_depth < 5  # the far plane is only float-precise to ~1 cm
+        assert (fl["depth"][v] - ref_depth)[near].abs().max() < 1e-4
+        assert torch.equal(fl["seg"][v], torch.where(s[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), s[..., 0], -1))
+    # boxes = pixel extent of the union of the group's geoms
+    for v in range(V):
+        for k, (_, geoms) in enumerate(groups):
+            mask = torch.isin(fl["seg"][v], torch.tensor(geoms, dtype=torch.long))
+            assert bool(fl["box_valid"][v, k]) == (int(mask.sum()) >= sim.BOX_MIN_PIXELS)
+            if mask.any():
+                i, j = torch.nonzero(mask, as_tuple=True)
+                expect = [j.min().item(), i.min().item(), j.max().item() + 1, i.max().item() + 1]
+                assert fl["boxes"][v, k].tolist() == expect
+    assert not fl["box_valid"][:, -1].any() and not fl["box_valid"][1, 3]  # empty group; wall not seen by the hand
+    # a box projected from the red cube's corners (convex, fully visible) matches its segmentation box within 1 px
+    pl = sim.pose_labels(model, data, _LABELS_CAMS)
+    corners = torch.tensor([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * 0.025
+    corners = corners + torch.tensor([0.0, 0.0, 0.025])
+    for v in range(V):
+        xy, _ = sim.project_points(corners, pl["cam_xpos"][v], pl["cam_xmat"][v],
+                                   float(model.cam_fovy[v]), 128, 128)
+        proj = torch.cat([xy.amin(0), xy.amax(0)])
+        assert (proj - fl["boxes"][v, 0]).abs().max() <= 1.0, (v, proj, fl["boxes"][v, 0])
+    # the same on a non-square image (fovy is the vertical field of view; pixels stay square)
+    wide = mujoco.Renderer(model, 72, 120)
+    fw = sim.frame_labels(model, data, wide, _LABELS_CAMS, groups)
+    wide.close()
+    for v in range(V):
+        xy, _ = sim.project_points(corners, pl["cam_xpos"][v], pl["cam_xmat"][v], float(model.cam_fovy[v]), 72, 120)
+        assert (torch.cat([xy.amin(0), xy.amax(0)]) - fw["boxes"][v, 0]).abs().max() <= 1.0
+    # depth + unprojection land every pixel of the red cube on its surface (cube centre (0, 0, 0.025), half 0.025)
+    for v in range(V):
+        top = torch.nonzero(fl["seg"][v] == gid("red"))
+        xy = top.flip(-1).float() + 0.5
+        world = sim.unproject_pixels(xy, fl["depth"][v][top[:, 0], top[:, 1]], pl["cam_xpos"][v], pl["cam_xmat"][v],
+                                     float(model.cam_fovy[v]), 128, 128)
+        rel = (world - torch.tensor([0.0, 0.0, 0.025])).abs()
+        assert len(top) > 20 and (rel.amax(-1) - 0.025).abs().max() < 1e-3
+
+
+def test_labels_track_follows_moving_object(_labels_env, tmp_path):
+    model, data, renderer, groups, gid = _labels_env
+    T = 12
+    states = [dict(puck=(-0.1 + 0.012 * t, -0.15 + 0.02 * t, 0.05 + 0.005 * t), puck_yaw=0.15 * t,
+                   hand=(0.01 * t, -0.01 * t, -0.005 * t, 0.03 * t)) for t in range(T)]
+    ep, steps = _labels_episode(_labels_env, states)
+    torch.save(ep, tmp_path / "ep.pt")  # episodes load with weights_only
+    ep = torch.load(tmp_path / "ep.pt", weights_only=True)
+    lab = ep["labels"]
+    puck_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "puck")
+    fovy = lab["cam_fovy"]
+    errors, exact = [], []
+    # the puck's top-face centre (translation) and its off-centre dot (translation + the body's turn), both views:
+    # the track against the projection of the true body-fixed point (exact) and against the rendered marker's
+    # centroid (independent of the projection code; biased by a few tenths of a pixel by perspective and pixels)
+    for view in range(2):
+        for local, geoms in (((0.0, 0.0, 0.002), [gid("puck"), gid("puck_dot")]), ((0.026, 0.0, 0.003), [gid("puck_dot")])):
+            world = lab["body_xpos"][:, puck_body] + lab["body_xmat"][:, puck_body] @ torch.tensor(local)
+            truth, _ = sim.project_points(world.unsqueeze(1), lab["cam_xpos"][:, view], lab["cam_xmat"][:, view],
+                                          float(fovy[view]), 128, 128)
+            tracks, vis = sim.episode_tracks(ep, 0, view, truth[0], horizon=T + 3)
+            assert tracks.shape == (T + 3, 1, 2) and vis.shape == (T + 3, 1) and vis.all()
+            assert torch.equal(tracks[T - 1], tracks[T + 2])  # clamped to the last frame
+            exact.append((tracks[:T, 0] - truth[:, 0]).norm(dim=-1))
+            errors.append(torch.stack([(tracks[t, 0] - _labels_centroid(steps[t]["seg"][view], geoms)[0]).norm()
+                                       for t in range(T)]))
+    exact, errors = torch.stack(exact), torch.stack(errors)
+    print("track vs true projection px: max %.4f; vs rendered centroid px: mean %.3f max %.3f"
+          % (exact.max(), errors.mean(), errors.max()))
+    assert exact.max() < 0.05 and errors.max() < 1.0, (exact, errors)
+
+
+def test_labels_eye_in_hand_static_and_occlusion(_labels_env):
+    model, data, renderer, groups, gid = _labels_env
+    T = 10
+    # the hand moves and turns above a static spot; the wall slides across the agentview's line of sight to the cube
+    states = [dict(hand=(0.008 * t, 0.006 * t, 0.01 * t, -0.05 * t), wall_y=0.05 * t) for t in range(T)]
+    ep, steps = _labels_episode(_labels_env, states)
+    q, _ = _labels_centroid(steps[0]["seg"][1], [gid("spot")])
+    tracks, vis = sim.episode_tracks(ep, 0, 1, q.view(1, 2), horizon=T)
+    err = torch.stack([(tracks[t, 0] - _labels_centroid(steps[t]["seg"][1], [gid("spot")])[0]).norm() for t in range(T)])
+    assert vis.all() and err.max() < 1.0, err
+    # agentview: the red cube's centre pixel is hidden exactly while the wall covers it
+    q, _ = _labels_centroid(steps[0]["seg"][0], [gid("red")])
+    tracks, vis = sim.episode_tracks(ep, 0, 0, q.view(1, 2), horizon=T)
+    i, j = int(q[1]), int(q[0])
+    covered = torch.tensor([int(s["seg"][0][i, j]) == gid("wall") for s in steps])
+    assert covered.any() and (~covered).sum() >= 2 and torch.equal(vis[:, 0], ~covered)
+    # a grid of table points seen by the moving hand camera: visible exactly where the table is seen at the
+    # projected pixel (no false occlusion from the depth test on a slanted view), invisible outside the image
+    ys, xs = torch.meshgrid(torch.arange(4, 128, 8) + 0.3, torch.arange(4, 128, 8) + 0.7, indexing="ij")
+    grid = torch.stack([xs.flatten(), ys.flatten()], -1)
+    seg0 = steps[0]["seg"][1]
+    grid = grid[seg0[grid[:, 1].long(), grid[:, 0].long()] == gid("table")]
+    tracks, vis = sim.episode_tracks(ep, 0, 1, grid, horizon=T)
+    for t in range(T):
+        xy = tracks[t]
+        inside = (xy >= 0).all(-1) & (xy < 128).all(-1)
+        assert not vis[t][~inside].any()
+        seen = steps[t]["seg"][1][xy[inside, 1].long(), xy[inside, 0].long()] == gid("table")
+        assert (vis[t][inside] == seen).float().mean() > 0.97
+    assert (~vis[-1]).any()  # some points left the image as the hand moved
+
+
+def test_labels_bad_input(_labels_env):
+    model, data, renderer, groups, _ = _labels_env
+    with pytest.raises(ValueError, match="unknown camera"):
+        sim.frame_labels(model, data, renderer, ["nope"], groups)
+    with pytest.raises(ValueError, match="geom ids"):
+        sim.frame_labels(model, data, renderer, _LABELS_CAMS, [("x", [model.ngeom])])
+    ep, _ = _labels_episode(_labels_env, [{}])
+    with pytest.raises(ValueError, match="t0"):
+        sim.episode_tracks(ep, 1, 0, torch.zeros(1, 2))
+    with pytest.raises(ValueError, match="query_xy"):
+        sim.episode_tracks(ep, 0, 0, torch.zeros(3))
+    assert sim.decode_depth(ep).shape == (1, 2, 128, 128) and sim.decode_seg(ep).min() >= -1
+
+
+# ==============================================================================================================
+# depth
+
+# Tests of depth.py: shapes, input checks, the invariance of the loss, a short training that beats the trivial
+# baselines on held-out scenes, and the optional Depth Anything backend on a tiny random config.
+
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _depth_scene_frames(n_scenes: int, views: int, seed: int, size: int = 64):
+    """Random tabletop scenes (checkered table, a wall, 2-5 coloured primitives) seen from random cameras, rendered
+    by MuJoCo: frames (N,3,S,S) float [0,1], depth (N,S,S) metres, valid (N,S,S) (the sky is invalid)."""
+    rng = random.Random(seed)
+    rgbs, deps = [], []
+    for _ in range(n_scenes):
+        geoms = []
+        for _ in range(rng.randint(2, 5)):
+            sx, sy, sz = (rng.uniform(0.02, 0.07) for _ in range(3))
+            kind = rng.choice(["box", "cylinder", "sphere"])
+            size_s, z = {"box": (f"{sx} {sy} {sz}", sz), "cylinder": (f"{sx} {sz}", sz), "sphere": (f"{sx}", sx)}[kind]
+            rgb = " ".join(f"{rng.random():.2f}" for _ in range(3))
+            geoms.append(f"<geom type='{kind}' size='{size_s}' pos='{rng.uniform(-.3, .3):.3f} "
+                         f"{rng.uniform(-.3, .3):.3f} {z:.3f}' euler='0 0 {rng.uniform(0, 180):.0f}' rgba='{rgb} 1'/>")
+        c1, c2 = (" ".join(f"{rng.uniform(.2, .8):.2f}" for _ in range(3)) for _ in range(2))
+        xml = f"""<mujoco><visual><quality shadowsize='0' offsamples='0'/><map znear='0.01'/></visual>
+        <asset><texture name='t' type='2d' builtin='checker' rgb1='{c1}' rgb2='{c2}' width='64' height='64'/>
+        <material name='m' texture='t' texrepeat='{rng.randint(2, 8)} {rng.randint(2, 8)}'/></asset>
+        <worldbody><light pos='{rng.uniform(-1, 1):.2f} {rng.uniform(-1, 1):.2f} 2.5' dir='0 0 -1'/>
+        <geom type='plane' size='.6 .6 .1' material='m'/><geom type='box' size='.02 .6 .15' pos='.62 0 .15'/>
+        {''.join(geoms)}</worldbody></mujoco>"""
+        model = mujoco.MjModel.from_xml_string(xml)
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        renderer = mujoco.Renderer(model, size, size)
+        for _ in range(views):
+            cam = mujoco.MjvCamera()
+            cam.lookat[:] = [rng.uniform(-.1, .1), rng.uniform(-.1, .1), 0.02]
+            close = rng.random() < 0.5
+            cam.distance = rng.uniform(0.25, 0.5) if close else rng.uniform(0.8, 1.3)
+            cam.elevation = -rng.uniform(60, 90) if close else -rng.uniform(25, 55)
+            cam.azimuth = rng.uniform(0, 360)
+            renderer.disable_depth_rendering()
+            renderer.update_scene(data, cam)
+            rgbs.append(torch.from_numpy(renderer.render().copy()))
+            renderer.enable_depth_rendering()
+            renderer.update_scene(data, cam)
+            deps.append(torch.from_numpy(renderer.render().copy()))
+        renderer.close()
+    frames = torch.stack(rgbs).permute(0, 3, 1, 2).float() / 255
+    dep = torch.stack(deps).float()
+    return frames, dep, dep < 3
+
+
+def test_depth_shapes_and_feature_size():
+    net = depth.DepthNet(depth.DepthConfig.cpu()).eval()
+    with torch.no_grad():
+        feats, rel = net(torch.rand(2, 2, 3, 128, 128))
+        f1, r1 = net(torch.rand(3, 3, 64, 96))
+    assert feats.shape == (2, 2, 16, 16, 16) and rel.shape == (2, 2, 1, 128, 128)
+    assert f1.shape == (3, 16, 8, 12) and r1.shape == (3, 1, 64, 96)
+    assert feats[0, 0].numel() * 4 == 16384  # 16 KiB per view in float32, as the docstring says
+
+
+def test_depth_bad_input_is_one_line_value_error():
+    net = depth.DepthNet()
+    for bad in (torch.rand(2, 2, 4, 128, 128), torch.rand(2, 128, 128), torch.rand(1, 3, 100, 128),
+                torch.zeros(1, 2, 3, 128, 128, dtype=torch.uint8)):
+        with pytest.raises(ValueError) as e:
+            net(bad)
+        assert "\n" not in str(e.value) and "expected" in str(e.value) and "got" in str(e.value)
+
+
+def test_depth_ssi_loss_invariant_to_scale_and_shift_of_prediction():
+    g = torch.Generator().manual_seed(0)
+    target = torch.rand(4, 32, 32, generator=g) + 0.5
+    pred = torch.rand(4, 32, 32, generator=g)
+    valid = torch.rand(4, 32, 32, generator=g) > 0.2
+    base = depth.ssi_loss(pred, target, valid)
+    for a, b in ((3.0, -7.0), (0.01, 2.0)):
+        assert torch.allclose(depth.ssi_loss(a * pred + b, target, valid), base, atol=1e-5)
+        assert abs(depth.depth_metrics(a * pred + b, target, valid)["absrel"]
+                   - depth.depth_metrics(pred, target, valid)["absrel"]) < 1e-5
+    # an exact affine image of the target costs nothing and scores perfectly; an inverted one does not
+    assert depth.ssi_loss(2 * target + 1, target, valid) < 1e-5
+    m = depth.depth_metrics(0.5 * target - 3, target, valid)
+    assert m["absrel"] < 1e-5 and m["delta1"] == 1.0
+    assert depth.ssi_loss(-target, target, valid) > 0.1
+
+
+def test_depth_baselines_defined_apart():
+    target = (torch.rand(1, 2, 16, 16) + 1).expand(3, 2, 16, 16) * torch.tensor([1.0, 2.0, 3.0])[:, None, None, None]
+    valid = torch.ones_like(target, dtype=torch.bool)
+    b = depth.baseline_metrics(target, valid, target, valid)
+    assert b["mean_map"]["absrel"] < 1e-5     # the frames are scaled copies of one map: its mean map aligns exactly
+    assert b["constant"]["absrel"] >= b["per_image_mean"]["absrel"] - 1e-6
+
+
+def test_depth_short_training_beats_baselines_on_held_out_scenes():
+    torch.manual_seed(0)
+    ftr, dtr, vtr = _depth_scene_frames(24, 4, seed=1)
+    fte, dte, vte = _depth_scene_frames(6, 4, seed=2)
+    cfg = depth.DepthConfig.cpu()
+    net = depth.DepthNet(cfg)
+    opt = torch.optim.AdamW(net.parameters(), cfg.lr, weight_decay=cfg.weight_decay)
+    steps = 100
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=steps, pct_start=0.1)
+    for _ in range(steps):
+        i = torch.randint(0, len(ftr), (8,))
+        depth.train_step(net, opt, ftr[i], dtr[i], vtr[i])
+        sched.step()
+    net.eval()
+    with torch.no_grad():
+        _, rel = net(fte)
+    got = depth.depth_metrics(rel, dte, vte)
+    base = depth.baseline_metrics(dte[:, None], vte[:, None], dtr[:, None], vtr[:, None])
+    # measured (2 torch seeds): AbsRel 0.053 vs per-image mean 0.138 and mean map 0.085; δ1 0.94 vs 0.79
+    assert got["absrel"] < 0.6 * base["per_image_mean"]["absrel"], (got, base)
+    assert got["absrel"] < 0.8 * base["mean_map"]["absrel"], (got, base)
+    assert got["delta1"] > base["per_image_mean"]["delta1"] + 0.1, (got, base)
+
+
+def test_depth_takes_sim_episodes_as_they_are_decoded():
+    env = sim.make_env("spatial", 0, robot="panda", image_size=64, seed=5, max_steps=6)
+    ep = sim.record_episode(env, 5, labels=True)
+    env.close()
+    frames = sim.decode_rgb(ep).permute(0, 1, 4, 2, 3).float() / 255       # (T,V,3,H,W)
+    dep = sim.decode_depth(ep)                                              # (T,V,H,W) metres
+    net = depth.DepthNet()
+    opt = torch.optim.AdamW(net.parameters(), 1e-3)
+    loss = depth.train_step(net, opt, frames, dep)
+    assert torch.isfinite(torch.tensor(loss))
+    feats, rel = net.eval()(frames)
+    assert feats.shape == (*frames.shape[:2], 16, 8, 8) and rel.shape == (*frames.shape[:2], 1, 64, 64)
+    assert depth.depth_metrics(3 * dep + 1, dep, dep > 0)["absrel"] < 1e-5
+
+
+def test_depth_anything_backend_tiny_config():
+    transformers = pytest.importorskip("transformers")
+    backbone = transformers.Dinov2Config(image_size=28, patch_size=14, hidden_size=32, num_hidden_layers=2,
+                                         num_attention_heads=2, intermediate_size=64,
+                                         out_features=["stage1", "stage2"], reshape_hidden_states=False)
+    cfg = transformers.DepthAnythingConfig(backbone_config=backbone, reassemble_hidden_size=32,
+                                           neck_hidden_sizes=[16, 32], reassemble_factors=[2, 1],
+                                           fusion_hidden_size=16, head_hidden_size=8)
+    net = depth.DepthAnythingBackend(cfg, feat_hw=8).eval()
+    with torch.no_grad():
+        feats, rel = net(torch.rand(2, 2, 3, 64, 64))
+    assert feats.shape == (2, 2, 16, 8, 8) and rel.shape == (2, 2, 1, 64, 64)
+    assert torch.isfinite(feats).all() and torch.isfinite(rel).all()
+    with pytest.raises(ValueError):
+        net(torch.rand(2, 64, 64))
+
+
+# ==============================================================================================================
+# layout
+
+# Tests of layout.py (LGOL): a short training on synthetic scenes beats a fixed-prior baseline, the phrase
+# decides what is found, layout_map is exact, augmentations stay in the image, bad inputs fail in one line, and the
+# Grounding DINO backend runs on a tiny random model (when transformers is installed).
+
+
+_LAYOUT_COLOURS = {"red": (0.85, 0.12, 0.1), "green": (0.1, 0.7, 0.2), "blue": (0.15, 0.25, 0.9),
+                   "yellow": (0.9, 0.85, 0.1)}
+
+
+_LAYOUT_PHRASES = [f"{c} {s}" for c in _LAYOUT_COLOURS for s in ("cube", "can")]
+
+
+_LAYOUT_VOCAB = _LAYOUT_PHRASES + ["gripper"]
+
+
+def _layout_text(texts, dim=64):
+    """Stand-in for ssi.text_features: hashed word vectors (the test must not depend on ssi.py)."""
+    words = [t.split() for t in texts]
+    L = max(len(w) for w in words)
+    out, mask = torch.zeros(len(texts), L, dim), torch.zeros(len(texts), L, dtype=torch.bool)
+    for b, ws in enumerate(words):
+        for i, w in enumerate(ws):
+            g = torch.Generator().manual_seed(int.from_bytes(hashlib.sha256(w.encode()).digest()[:8], "little") >> 1)
+            out[b, i], mask[b, i] = torch.randn(dim, generator=g) / dim ** 0.5, True
+    return out, mask
+
+
+def _layout_scenes(n, size, seed):
+    """n textured frames with 2-4 non-overlapping cubes (squares) / cans (discs), often two of the same phrase, and
+    usually a grey two-finger gripper. Returns frames (n,3,size,size) and a target table over _LAYOUT_VOCAB:
+    boxes (n,P,4,4), valid (n,P,4) — up to 4 instances of each phrase."""
+    g = torch.Generator().manual_seed(seed)
+    ys, xs = torch.meshgrid(torch.arange(size) + 0.5, torch.arange(size) + 0.5, indexing="ij")
+    frames = []
+    boxes, valid = torch.zeros(n, len(_LAYOUT_VOCAB), 4, 4), torch.zeros(n, len(_LAYOUT_VOCAB), 4, dtype=torch.bool)
+    ri = lambda lo, hi: int(torch.randint(lo, hi, (1,), generator=g))  # noqa: E731
+    for i in range(n):
+        tex = F.interpolate(torch.rand(1, 3, 6, 6, generator=g), size=(size, size), mode="bilinear")[0]
+        img = (torch.rand(3, 1, 1, generator=g) * 0.5 + 0.25 + 0.25 * (tex - 0.5)).clamp(0, 1)
+        img = img + 0.05 * torch.randn(3, size, size, generator=g)
+        objs = []
+        for o in range(ri(2, 5)):
+            ph = objs[0][0] if objs and torch.rand(1, generator=g) < 0.35 else _LAYOUT_PHRASES[ri(0, 8)]
+            s = ri(size // 16 + 3, size // 6 + 3)
+            x0, y0 = ri(0, size - s), ri(0, size - s)
+            box = (x0, y0, x0 + s, y0 + s)
+            if all(b[2] + 2 <= box[0] or b[0] >= box[2] + 2 or b[3] + 2 <= box[1] or b[1] >= box[3] + 2
+                   for _, b in objs):
+                objs.append((ph, box))
+        if torch.rand(1, generator=g) < 0.8:
+            w = ri(size // 8, size // 4)
+            x0, y0 = ri(0, size - w), ri(0, size - w)
+            objs.append(("gripper", (x0, y0, x0 + w, y0 + w)))
+        for ph, (x0, y0, x1, y1) in objs:
+            inside = (xs >= x0) & (xs < x1) & (ys >= y0) & (ys < y1)
+            if ph == "gripper":  # palm on top, two fingers down
+                f = (x1 - x0) / 4
+                m = inside & ((ys < y0 + 0.35 * (y1 - y0)) | (xs < x0 + f) | (xs >= x1 - f))
+                col = torch.tensor([0.3, 0.3, 0.32])
+            else:
+                colour, shape = ph.split()
+                col = torch.tensor(_LAYOUT_COLOURS[colour])
+                r = (x1 - x0) / 2
+                m = inside if shape == "cube" else ((xs - x0 - r) ** 2 + (ys - y0 - r) ** 2 < r * r)
+            shade = 0.85 + 0.3 * (ys - y0) / (y1 - y0)
+            img = torch.where(m, (col[:, None, None] * shade).clamp(0, 1), img)
+            p = _LAYOUT_VOCAB.index(ph)
+            k = int(valid[i, p].sum())
+            boxes[i, p, k], valid[i, p, k] = torch.tensor([x0, y0, x1, y1], dtype=torch.float32), True
+        frames.append(img.clamp(0, 1))
+    return torch.stack(frames), boxes, valid
+
+
+def _layout_rows(valid):
+    """(frame, phrase) index pairs of the phrases present in each frame: what a caller would query."""
+    f, p = valid.any(-1).nonzero(as_tuple=True)
+    return f, p
+
+
+@pytest.fixture(scope="module")
+def _layout_trained():
+    """Trains on 200 synthetic 64² frames, 8 frames × all 9 phrases a step (absent phrases are negatives)."""
+    torch.manual_seed(0)
+    frames, boxes, valid = _layout_scenes(200, 64, seed=0)
+    text, mask = _layout_text(_LAYOUT_VOCAB)
+    model = layout.Localiser(layout.LayoutConfig(image_size=64))
+    opt = torch.optim.AdamW(model.parameters(), lr=4e-3, weight_decay=1e-4)
+    g = torch.Generator().manual_seed(0)
+    P = len(_LAYOUT_VOCAB)
+    for _ in range(130):
+        f = torch.randint(0, len(frames), (8,), generator=g)
+        layout.train_step(model, opt, frames[f], text.expand(8, -1, -1, -1), mask.expand(8, -1, -1),
+                          boxes[f], valid[f])
+    return model.eval(), boxes[valid]
+
+
+def test_layout_training_beats_prior_box(_layout_trained):
+    model, train_boxes = _layout_trained
+    frames, boxes, valid = _layout_scenes(60, 64, seed=1)
+    f, p = _layout_rows(valid)
+    text, mask = _layout_text(_LAYOUT_VOCAB)
+    pred, scores = model.detect(frames[f], text[p], mask[p], max_boxes=8)
+    got = layout.box_metrics(pred, scores, boxes[f, p], valid[f, p])
+    # Trivial baseline: the mean training box, once per row, fully confident.
+    prior = train_boxes.mean(0).expand(len(f), 1, 4)
+    base = layout.box_metrics(prior, torch.ones(len(f), 1), boxes[f, p], valid[f, p])
+    # measured: recall 0.86, precision 0.90 (model seeds 1, 2: 0.79 / 0.82, 0.49 / 0.78) vs 0.005 / 0.006
+    assert got["recall"] >= base["recall"] + 0.35, (got, base)
+    assert got["precision"] >= base["precision"] + 0.5, (got, base)
+
+
+def test_layout_phrase_decides_what_is_found(_layout_trained):
+    model, _ = _layout_trained
+    frames, boxes, valid = _layout_scenes(60, 64, seed=2)
+    text, mask = _layout_text(_LAYOUT_VOCAB)
+    pred, _ = model.detect(frames, text.expand(60, -1, -1, -1), mask.expand(60, -1, -1), max_boxes=8)
+    top = pred[:, :, 0]                                                   # (frames, phrases, 4)
+    own, other = [], []
+    for i in range(len(frames)):  # pairs of distinct object phrases present in the same frame
+        present = [p for p in valid[i].any(-1).nonzero().flatten().tolist() if _LAYOUT_VOCAB[p] != "gripper"]
+        for p in present:
+            for q in present:
+                if q != p:
+                    own.append(layout.box_iou(top[i, p:p + 1], boxes[i, p][valid[i, p]]).max())
+                    other.append(layout.box_iou(top[i, p:p + 1], boxes[i, q][valid[i, q]]).max())
+    own, other = torch.stack(own), torch.stack(other)
+    assert len(own) > 30
+    # the best box for a phrase lies on that phrase's object far more often than on another object of the frame
+    hit_own, hit_other = (own >= 0.5).float().mean(), (other >= 0.5).float().mean()
+    assert hit_own >= hit_other + 0.4 and hit_other <= 0.15, (hit_own, hit_other)
+
+
+def test_layout_multi_phrase_detect_matches_rows(_layout_trained):
+    model, _ = _layout_trained
+    frames = _layout_scenes(2, 64, seed=3)[0]
+    text, mask = _layout_text(["red cube", "gripper", "blue can"])
+    b4, s4 = model.detect(frames, text.expand(2, -1, -1, -1), mask.expand(2, -1, -1), max_boxes=5)
+    assert b4.shape == (2, 3, 5, 4) and s4.shape == (2, 3, 5)
+    for p in range(3):
+        b, s = model.detect(frames, text[p].expand(2, -1, -1), mask[p].expand(2, -1), max_boxes=5)
+        assert torch.allclose(b, b4[:, p], atol=1e-4) and torch.allclose(s, s4[:, p], atol=1e-5)
+    assert (b4[..., 0::2] >= 0).all() and (b4[..., 0::2] <= 64).all() and (b4[..., 1::2] <= 64).all()
+
+
+def test_layout_decode_peaks_and_box_nms():
+    """Two separate peaks of one phrase are two boxes; a second peak inside the same large box is dropped."""
+    model = layout.Localiser(layout.LayoutConfig())
+    out = torch.full((1, 5, 8, 8), -9.0)
+    out[:, 1:3] = 0.0                                    # log size 0: 4×4-pixel boxes
+    out[:, 3:] = 0.0                                     # offset sigmoid(0) = 0.5: cell centres
+    out[0, 0, 1, 1], out[0, 0, 1, 5] = 3.0, 2.0          # two identical objects, far apart
+    boxes, scores = model.decode(out, 32, 32, max_boxes=3)
+    assert scores[0, :2].tolist() == pytest.approx([torch.sigmoid(torch.tensor(3.0)).item(),
+                                                    torch.sigmoid(torch.tensor(2.0)).item()])
+    assert torch.allclose(boxes[0, :2], torch.tensor([[4.0, 4, 8, 8], [20, 4, 24, 8]]))
+    assert scores[0, 2] < 0.01
+    out[0, 1:3, 5, 5] = math.log(8)                      # a large 32×32 box centred at (22, 22) ...
+    out[0, 0, 5, 5], out[0, 0, 5, 3] = 4.0, 1.0          # ... with a weaker second peak inside it
+    out[0, 1:3, 5, 3] = math.log(7)
+    boxes, scores = model.decode(out, 32, 32, max_boxes=4)
+    kept = boxes[0][scores[0] > 0.35]
+    assert len(kept) == 3 and not (layout.box_iou(kept, kept).triu(1) > 0.5).any()
+
+
+def test_layout_map_exact_cover_overlap_and_threshold():
+    boxes = torch.tensor([[[0.0, 0.0, 4.0, 2.0],      # integer corners: exactly 4×2 pixels
+                           [2.0, 1.0, 6.0, 3.0],      # overlaps the first on pixels (1, 2..3)
+                           [5.4, 5.4, 6.6, 6.6],      # centres 5.5 and 6.5 lie inside: pixels (5..6, 5..6)
+                           [0.0, 6.0, 8.0, 8.0]]])    # below the threshold: vanishes
+    scores = torch.tensor([[0.5, 0.8, 0.9, 0.34]])
+    m = layout.layout_map(boxes, scores, 8, 8)
+    assert m.shape == (1, 1, 8, 8)
+    want = torch.zeros(8, 8)
+    want[0:2, 0:4] = 0.5
+    want[1:3, 2:6] = 0.8
+    want[5:7, 5:7] = 0.9
+    assert torch.equal(m[0, 0], want)
+    # leading dims, K = 0, and a threshold that keeps everything
+    assert layout.layout_map(boxes.expand(3, 2, 4, 4), scores.expand(3, 2, 4), 8, 8).shape == (3, 2, 1, 8, 8)
+    assert layout.layout_map(torch.zeros(2, 0, 4), torch.zeros(2, 0), 5, 7).abs().sum() == 0
+    assert layout.layout_map(boxes, scores, 8, 8, threshold=0.0)[0, 0, 7, 0] == pytest.approx(0.34)
+
+
+def test_layout_augment_boxes_stay_inside_and_probabilities_act():
+    g = torch.Generator().manual_seed(0)
+    x0y0 = torch.rand(500, 6, 2, generator=g) * 100
+    boxes = torch.cat([x0y0, x0y0 + 4 + torch.rand(500, 6, 2, generator=g) * 60], -1).clamp(max=128)
+    scores = torch.rand(500, 6, generator=g)
+    b, s = layout.augment_boxes(boxes, scores, 128, 96, generator=g, p_translate=1, p_scale=1, p_insert=1)
+    assert (b[..., 0] >= 0).all() and (b[..., 2] <= 96).all() and (b[..., 1] >= 0).all() and (b[..., 3] <= 128).all()
+    assert (b[..., 2:] >= b[..., :2]).all()
+    assert not torch.allclose(b, boxes)
+    same = layout.augment_boxes(boxes, scores, 128, 128, p_translate=0, p_scale=0, p_delete=0, p_insert=0)
+    assert torch.equal(same[0], boxes) and torch.equal(same[1], scores)
+    _, gone = layout.augment_boxes(boxes, scores, 128, 128, p_delete=1, p_insert=0)
+    assert gone.abs().sum() == 0
+    bi, si = layout.augment_boxes(boxes, torch.zeros(500, 6), 128, 128, p_translate=0, p_scale=0, p_insert=1)
+    assert ((si > 0.35).sum(-1) == 1).all()  # exactly one inserted box per row, above the threshold
+    assert ((bi[..., 2:] - bi[..., :2]).prod(-1)[si > 0] > 0).all()
+    with pytest.raises(ValueError, match="p_delete"):
+        layout.augment_boxes(boxes, scores, 128, 128, p_delete=1.5)
+
+
+def test_layout_group_boxes_and_metrics():
+    names = ["red cube", "plate", "red cube", "gripper"]
+    boxes = torch.arange(2 * 4 * 4, dtype=torch.float32).view(2, 4, 4)
+    valid = torch.tensor([[True, True, False, True], [True, False, True, True]])
+    phrases, gb, gv = layout.group_boxes(boxes, valid, names)
+    assert phrases == ["red cube", "plate", "gripper"] and gb.shape == (2, 3, 2, 4) and gv.shape == (2, 3, 2)
+    assert torch.equal(gb[1, 0], boxes[1, [0, 2]]) and gv[0, 0].tolist() == [True, False]
+    assert gv[:, 1, 1].tolist() == [False, False] and gb[:, 1, 1].abs().sum() == 0
+    vocab = ["blue can", "gripper", "plate", "red cube"]
+    phrases, vb, vv = layout.group_boxes(boxes, valid, names, vocab=vocab)
+    assert phrases == vocab and vb.shape == (2, 4, 2, 4) and not vv[:, 0].any()  # absent phrase: a negative
+    assert torch.equal(vb[:, 3], gb[:, 0]) and torch.equal(vv[:, 2], gv[:, 1])
+    with pytest.raises(ValueError, match="missing"):
+        layout.group_boxes(boxes, valid, names, vocab=["plate"])
+    gt = torch.tensor([[[0.0, 0, 10, 10], [20, 20, 30, 30]]])
+    pred = torch.tensor([[[20.0, 20, 30, 31], [0, 0, 10, 10], [0, 0, 11, 10], [50, 50, 60, 60]]])
+    m = layout.box_metrics(pred, torch.tensor([[0.9, 0.8, 0.7, 0.2]]), gt, torch.tensor([[True, True]]))
+    assert (m["tp"], m["n_pred"], m["n_gt"]) == (2, 3, 2)  # the duplicate of box 0 is a false positive
+    assert m["recall"] == 1.0 and m["precision"] == pytest.approx(2 / 3)
+
+
+def test_layout_bad_inputs_raise_one_line():
+    model = layout.Localiser(layout.LayoutConfig()).eval()
+    text, mask = torch.randn(2, 3, 64), torch.ones(2, 3, dtype=torch.bool)
+    frames = torch.rand(2, 3, 32, 32)
+    cases = [((frames * 255).byte(), text, mask, "dtype"), (frames[:, :2], text, mask, "frames"),
+             (frames[0], text, mask, "frames"), (frames, text[:0], mask[:0], "text"),
+             (frames, text, torch.zeros(2, 3, dtype=torch.bool), "empty phrase"),
+             (frames, torch.randn(2, 3, 32), mask, "text"), (frames, text, mask[:, :2], "mask")]
+    for f, t, m, word in cases:
+        with pytest.raises(ValueError, match=word) as e:
+            model.detect(f, t, m)
+        assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match="empty phrase"):
+        model.detect(frames[:0], text[:0], mask[:0])
+    with pytest.raises(ValueError, match="scores"):
+        layout.layout_map(torch.zeros(1, 3, 4), torch.zeros(1, 2), 8, 8)
+    with pytest.raises(ValueError, match="gt_boxes"):
+        model.loss(frames, text, mask, torch.zeros(2, 2, 4), torch.zeros(2, 3, dtype=torch.bool))
+
+
+def test_layout_train_step_one_phrase_a_row_and_negatives():
+    """The (B,L,D) form ssi.py's loop uses: a finite loss, and all-False rows (negatives) are fine."""
+    torch.manual_seed(0)
+    model = layout.Localiser(layout.LayoutConfig(image_size=32))
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    text, mask = _layout_text(["red cube", "gripper", "blue can"])
+    boxes = torch.tensor([[[4.0, 4, 12, 12], [0, 0, 0, 0]]] * 3)
+    valid = torch.tensor([[True, False], [False, False], [True, True]])
+    losses = [layout.train_step(model, opt, torch.rand(3, 3, 32, 32), text, mask, boxes, valid) for _ in range(2)]
+    assert all(torch.isfinite(torch.tensor(losses))) and model.training
+
+
+def test_layout_bench_reports_ms():
+    r = layout.bench(image_size=64, reps=3, threads=1)
+    assert r["ms_per_frame"] > 0 and r["phrases"] == 1
+
+
+def test_layout_grounding_dino_backend_tiny():
+    transformers = pytest.importorskip("transformers")
+    words = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", ".", "red", "blue", "cube", "gripper"]
+    tok = transformers.BertTokenizerFast(vocab={w: i for i, w in enumerate(words)})
+    cfg = transformers.GroundingDinoConfig(
+        backbone_config=transformers.SwinConfig(image_size=64, patch_size=4, embed_dim=8, depths=[1, 1],
+                                                num_heads=[1, 1], window_size=4, out_features=["stage1", "stage2"]),
+        text_config=transformers.BertConfig(vocab_size=len(words), hidden_size=16, num_hidden_layers=1,
+                                            num_attention_heads=1, intermediate_size=16, max_position_embeddings=32),
+        num_queries=10, encoder_layers=1, decoder_layers=2, d_model=32, encoder_ffn_dim=32, decoder_ffn_dim=32,
+        encoder_attention_heads=2, decoder_attention_heads=2, num_feature_levels=2, encoder_n_points=1,
+        decoder_n_points=1, max_text_len=32)
+    torch.manual_seed(0)
+    backend = layout.GroundingDinoBackend(transformers.GroundingDinoForObjectDetection(cfg), tok, resize=64)
+    boxes, scores = backend.detect(torch.rand(2, 3, 48, 64), ["red cube", "gripper"], max_boxes=12)
+    assert boxes.shape == (2, 12, 4) and scores.shape == (2, 12)  # 10 queries, padded to 12
+    assert (scores[:, :10] > 0).all() and (scores[:, 10:] == 0).all() and (scores[:, :-1] >= scores[:, 1:]).all()
+    assert (boxes[..., 0::2] <= 64).all() and (boxes[..., 1::2] <= 48).all() and (boxes >= 0).all()
+    assert layout.layout_map(boxes, scores, 48, 64).shape == (2, 1, 48, 64)
+    with pytest.raises(ValueError, match="phrases"):
+        backend.detect(torch.rand(2, 3, 48, 64), ["red cube", ""])
+
+
+# ==============================================================================================================
+# motion
+
+# Tests of motion.py (ICMP): shapes, sampling, augmentation, LK ground truth, training from action-free data.
+
+
+_MOTION_COLOURS = {"red": (0.95, 0.1, 0.1), "green": (0.1, 0.85, 0.1), "blue": (0.1, 0.2, 0.95)}
+
+
+_MOTION_DIRS = {"left": (-1.0, 0.0), "right": (1.0, 0.0), "up": (0.0, -1.0), "down": (0.0, 1.0)}
+
+
+def _motion_text(texts, dim=64):
+    """Stand-in for ssi.text_features: hashed word vectors (deterministic, parameter-free)."""
+    toks = [t.lower().split() for t in texts]
+    L = max(len(t) for t in toks)
+    out, mask = torch.zeros(len(texts), L, dim), torch.zeros(len(texts), L, dtype=torch.bool)
+    for b, words in enumerate(toks):
+        for i, w in enumerate(words):
+            g = torch.Generator().manual_seed(int.from_bytes(hashlib.sha256(w.encode()).digest()[:8], "little") >> 1)
+            out[b, i], mask[b, i] = torch.randn(dim, generator=g) / dim ** 0.5, True
+    return out, mask
+
+
+def _motion_toy_batch(B, gen, size=64, speed=1.0, wrong=False):
+    """Three coloured squares; the instruction names one and a direction; only that square moves (speed px/step).
+
+    Tracks: a 6x6 grid plus 28 points on the moving square (as ATM keeps moving tracks plus a grid). With
+    wrong=True the text names another direction than the one the square takes."""
+    H = 16
+    frames = 0.5 + 0.05 * torch.randn(B, 3, size, size, generator=gen)
+    layout = torch.zeros(B, 1, size, size)
+    grid = (torch.stack(torch.meshgrid(torch.arange(6), torch.arange(6), indexing="xy"), -1).reshape(-1, 2) + 0.5) / 6
+    tracks, texts = [], []
+    names, dirs = list(_MOTION_COLOURS), list(_MOTION_DIRS)
+    for b in range(B):
+        corners = []
+        while len(corners) < 3:                       # non-overlapping 10-px squares
+            c = torch.randint(2, size - 12, (2,), generator=gen)
+            if all((c - o).abs().max() > 12 for o in corners):
+                corners.append(c)
+        for (x, y), name in zip(corners, names):
+            frames[b, :, y:y + 10, x:x + 10] = torch.tensor(_MOTION_COLOURS[name])[:, None, None]
+        k = int(torch.randint(3, (1,), generator=gen))
+        x, y = corners[k].tolist()
+        end = [(x - 15 * speed, y), (x + 15 * speed, y), (x, y - 15 * speed), (x, y + 15 * speed)]
+        fits = [i for i, (ex, ey) in enumerate(end) if 0 <= ex <= size - 10 and 0 <= ey <= size - 10]
+        d = fits[int(torch.randint(len(fits), (1,), generator=gen))]   # the square stays in the image
+        layout[b, 0, y:y + 10, x:x + 10] = 1.0
+        other = (d + 1 + int(torch.randint(3, (1,), generator=gen))) % 4    # drawn always: same scenes either way
+        said = other if wrong else d
+        texts.append(f"move the {names[k]} block {dirs[said]}")
+        on = (torch.tensor([x, y]) + 10 * torch.rand(28, 2, generator=gen)) / size
+        start = torch.cat([grid, on])                                          # (N, 2)
+        inside = ((start * size >= torch.tensor([x, y])) & (start * size < torch.tensor([x + 10, y + 10]))).all(1)
+        step = torch.tensor(_MOTION_DIRS[dirs[d]]) * speed / size
+        tracks.append(start[:, None] + inside[:, None, None] * step * torch.arange(H)[None, :, None])
+    text, mask = _motion_text(texts)
+    tracks = torch.stack(tracks)
+    return {"frames": frames.clamp(0, 1), "layout": layout, "text": text, "text_mask": mask, "tracks": tracks,
+            "vis": torch.ones(tracks.shape[:3], dtype=torch.bool)}
+
+
+def _motion_pattern_video(T=6, size=64, shift=(1.3, -0.7)):
+    """A smooth random texture translated by `shift` px per frame: (T, size, size, 3) uint8."""
+    g = torch.Generator().manual_seed(0)
+    tex = (torch.rand(1, 3, 24, 24, generator=g) * 255)
+    tex = torch.nn.functional.interpolate(tex, size=(3 * size, 3 * size), mode="bicubic").clamp(0, 255)
+    tex = tex[0].permute(1, 2, 0).contiguous().to(torch.uint8).numpy()
+    frames = []
+    for t in range(T):
+        m = torch.tensor([[1.0, 0.0, size + shift[0] * t], [0.0, 1.0, size + shift[1] * t]]).numpy()
+        moved = cv2.warpAffine(tex, m, (3 * size, 3 * size), flags=cv2.INTER_CUBIC)
+        frames.append(torch.from_numpy(moved[size:2 * size, size:2 * size].copy()))
+    return torch.stack(frames)
+
+
+def test_motion_shapes_and_normalisation():
+    cfg = motion.MotionConfig.cpu()
+    model = motion.TrackTransformer(cfg)
+    g = torch.Generator().manual_seed(0)
+    b = _motion_toy_batch(3, g)
+    pts = motion.sample_points(b["layout"], 20, generator=g)
+    assert pts.shape == (3, 20, 2) and bool(((pts >= 0) & (pts <= 1)).all())
+    tr = model.predict(b["frames"], b["text"], b["text_mask"], b["layout"], pts)
+    assert tr.shape == (3, 20, cfg.horizon, 2)
+    assert torch.equal(tr[:, :, 0], pts)
+    out = model(b["frames"], b["text"], b["text_mask"], b["layout"], pts, mask_ratio=0.5)
+    assert out["masked"].sum(1).tolist() == [out["masked"].shape[1] // 2] * 3
+    _, parts = motion.track_loss(out, out["tracks"].detach(), torch.ones(3, 20, cfg.horizon, dtype=torch.bool), cfg)
+    assert parts["track"] == 0 and parts["recon"] > 0
+    px = torch.tensor([[0.0, 0.0], [63.5, 10.25], [128.0, 96.0]])
+    assert torch.allclose(motion.to_pixels(motion.to_normalised(px, (96, 128)), (96, 128)), px)
+    assert torch.allclose(motion.to_normalised(px, (96, 128))[2], torch.tensor([1.0, 1.0]))
+    assert motion.ade_fde(motion.still_tracks(b["tracks"]), b["tracks"], b["vis"], (64, 64))[1] > 5
+
+
+def test_motion_hybrid_sampling_targets_layout():
+    layout = torch.zeros(4, 1, 64, 64)
+    layout[:, :, 10:20, 30:46] = 0.9                        # 160 of 4096 pixels: ~4% of uniform points land here
+    layout[3] = 0.0                                          # empty map: falls back to uniform
+    g = torch.Generator().manual_seed(1)
+    inside = lambda p: ((p[..., 0] >= 30 / 64) & (p[..., 0] < 46 / 64) & (p[..., 1] >= 10 / 64)  # noqa: E731
+                        & (p[..., 1] < 20 / 64)).float()
+    hy = motion.sample_points(layout, 64, "hybrid", generator=g)
+    un = motion.sample_points(layout, 64, "uniform", generator=g)
+    share_hy, share_un = inside(hy[:3]).mean(), inside(un[:3]).mean()
+    assert 0.45 <= share_hy <= 0.6, share_hy
+    assert share_un < 0.15, share_un
+    assert inside(hy[3]).mean() < 0.15
+    with pytest.raises(ValueError, match="mode"):
+        motion.sample_points(layout, 8, "var")
+
+
+def test_motion_training_points_visible_at_start():
+    tracks = torch.rand(2, 10, 16, 2)
+    vis = torch.zeros(2, 10, 16, dtype=torch.bool)
+    vis[0, 3, 0] = vis[1, 7] = True
+    tr, v = motion.sample_training_points(tracks, vis, 32, torch.Generator().manual_seed(0))
+    assert tr.shape == (2, 32, 16, 2) and v.shape == (2, 32, 16)
+    assert torch.equal(tr[0], tracks[0, 3].expand(32, 16, 2)) and bool(v[1].all())
+
+
+def test_motion_shift_keeps_dot_under_track():
+    cfg = motion.MotionConfig.cpu()
+    cfg.jitter, cfg.aug_prob = 0.0, 1.0
+    g = torch.Generator().manual_seed(3)
+    frames = torch.zeros(16, 3, 64, 48)                      # non-square: x and y offsets must not mix
+    dots = torch.tensor([[5, 40], [30, 7], [44, 60], [0, 0]]).repeat(4, 1)  # (x, y) pixel per sample
+    for b, (x, y) in enumerate(dots.tolist()):
+        frames[b, :, y, x] = 1.0
+    tracks = motion.to_normalised(dots.float() + 0.5, (64, 48))[:, None, None].expand(16, 1, 16, 2)
+    f2, _, t2 = motion.augment(frames, torch.zeros(16, 1, 64, 48), tracks, cfg, g)
+    moved = False
+    for b in range(16):
+        if dots[b].tolist() == [0, 0]:
+            continue                                          # a corner dot is smeared by replicate padding
+        x, y = motion.to_pixels(t2[b, 0, 0], (64, 48)).tolist()
+        assert 0 <= x < 48 and 0 <= y < 64
+        assert f2[b, 0, int(y), int(x)] == 1.0, (b, x, y)
+        moved |= (int(x), int(y)) != tuple(dots[b].tolist())
+    assert moved
+
+
+def test_motion_lk_recovers_pattern_motion():
+    frames = _motion_pattern_video()
+    q = torch.tensor([[20.5, 20.5], [32.0, 32.0], [44.5, 40.5], [30.5, 45.5]])
+    tracks, vis = motion.lk_tracks(frames, q)
+    true = q[None] + torch.tensor([1.3, -0.7]) * torch.arange(6.0)[:, None, None]
+    assert bool(vis.all())
+    assert (tracks - true).norm(dim=-1).max() < 0.5
+    auto, vis_auto = motion.lk_tracks(frames)                # no query: moving points (+5 px) and the grids
+    assert auto.shape[1] >= 2 * 49 and vis_auto.shape == auto.shape[:2]
+
+
+def test_motion_video_tracks_and_bad_input():
+    frames = _motion_pattern_video(T=20, shift=(1.0, 0.5))
+    with tempfile.TemporaryDirectory() as d:
+        path = os.path.join(d, "clip.avi")
+        w = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 64))
+        for f in frames:
+            w.write(cv2.cvtColor(f.numpy(), cv2.COLOR_RGB2BGR))
+        w.release()
+        out = motion.video_tracks(path, size=None)
+        assert out["tracks"].shape[0] == 20 and out["image_size"] == (64, 64)
+        moved = out["tracks"][-1] - out["tracks"][0]
+        assert out["vis"][-1].any() and (moved[out["vis"][-1]].mean(0) - torch.tensor([19.0, 9.5])).norm() < 1.5
+        bad = os.path.join(d, "not_a_video.mp4")
+        open(bad, "w").write("hello")
+        for p in (bad, os.path.join(d, "missing.mp4")):
+            with pytest.raises(ValueError, match="cannot read") as e:
+                motion.video_tracks(p)
+            assert "\n" not in str(e.value)
+    model = motion.TrackTransformer(motion.MotionConfig.cpu())
+    b = _motion_toy_batch(2, torch.Generator().manual_seed(0))
+    args = [b["frames"], b["text"], b["text_mask"], b["layout"], torch.rand(2, 4, 2)]
+    for i, bad_value, word in [(4, torch.rand(2, 0, 2), "points"), (0, torch.rand(2, 64, 64, 3), "frames"),
+                               (0, torch.rand(3, 64, 64), "frames"), (3, torch.rand(2, 64, 64), "layout")]:
+        with pytest.raises(ValueError, match=word) as e:
+            model.predict(*(args[:i] + [bad_value] + args[i + 1:]))
+        assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match="points"):
+        motion.sample_points(b["layout"], 0)
+    with pytest.raises(ValueError, match="frames"):
+        motion.lk_tracks(torch.zeros(4, 32, 32))
+
+
+def test_motion_action_free_data_path():
+    """An episode-like record without actions: frames -> LK tracks -> windows -> a training step."""
+    frames = _motion_pattern_video(T=20, shift=(0.8, 0.4))
+    episode = {"frames": frames, "instruction": "slide the texture right", "actions": torch.zeros(20, 7)}
+    del episode["actions"]
+    tracks, vis = motion.lk_tracks(episode["frames"])
+    win = motion.make_windows(episode["frames"], tracks, vis, horizon=16, stride=4)
+    n = win["frames"].shape[0]
+    assert win["tracks"].shape == (n, tracks.shape[1], 16, 2) and win["vis"].shape == (n, tracks.shape[1], 16)
+    text, mask = _motion_text([episode["instruction"]] * n)
+    batch = {**win, "layout": torch.zeros(n, 1, 64, 64), "text": text, "text_mask": mask}
+    model = motion.TrackTransformer(motion.MotionConfig.cpu())
+    assert isinstance(motion.train_step(model, motion.make_optimizer(model), batch), float)
+
+
+def test_motion_short_training_beats_still_and_reads_the_instruction():
+    torch.manual_seed(0)
+    model = motion.TrackTransformer(motion.MotionConfig.cpu())
+    opt = motion.make_optimizer(model)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(80):
+        motion.train_step(model, opt, _motion_toy_batch(16, g), g)
+    ade = {}
+    for wrong in (False, True):
+        test = _motion_toy_batch(64, torch.Generator().manual_seed(123), wrong=wrong)   # same scenes and motion
+        pred = model.predict(test["frames"], test["text"], test["text_mask"], test["layout"], test["tracks"][:, :, 0])
+        ade[wrong] = motion.ade_fde(pred, test["tracks"], test["vis"], (64, 64))[0]
+    still = motion.ade_fde(motion.still_tracks(test["tracks"]), test["tracks"], test["vis"], (64, 64))[0]
+    assert ade[False] < 0.5 * still, (ade, still)
+    assert ade[True] > 2 * ade[False], (ade, still)        # the direction comes from the words alone
+
+
+# ==============================================================================================================
+# planner
+
+# Tests of planner.py (the Diffusion Action Planner) on synthetic tensors.
+
+
+def _planner_small(**kw) -> planner.PlannerConfig:
+    """A cheap shape with every modality on, for the shape and error tests."""
+    base = dict(image_size=32, depth_size=8, layout_size=8, depth_channels=8, grid=4, n_points=4, track_horizon=16,
+                width=32, heads=4, layers=1, mlp_ratio=2, feat_dim=16, rgb_base=8, down_dims=(16, 32),
+                step_embed_dim=16, proprio_dim=5)
+    return planner.PlannerConfig.cpu(**{**base, **kw})
+
+
+def _planner_obs(cfg, B, rgb_hw=40, dhw=6):
+    """Inputs at sizes other than the config's, to exercise the resizing."""
+    To, V = cfg.n_obs_steps, cfg.views
+    obs = {"rgb": torch.rand(B, To, V, 3, rgb_hw, rgb_hw), "depth": torch.randn(B, To, V, cfg.depth_channels, dhw, dhw),
+           "layout": torch.rand(B, To, V, 1, 16, 16), "tracks": torch.rand(B, To, V, cfg.n_points, cfg.track_horizon, 2),
+           "proprio": torch.randn(B, To, cfg.proprio_dim)}
+    return obs
+
+
+# ------------------------------------------------------------------------------------------------- shapes, variants
+@pytest.mark.parametrize("variant", sorted(planner.VARIANTS))
+def test_planner_shapes_every_variant(variant):
+    torch.manual_seed(0)
+    cfg = _planner_small(**planner.VARIANTS[variant])
+    model = planner.DAP(cfg)
+    obs = {k: v for k, v in _planner_obs(cfg, 3).items() if k in model.expected_shapes()}
+    s = model.encode(obs)
+    assert s.shape == (3, cfg.n_obs_steps * (cfg.width + cfg.proprio_dim))
+    loss = model.compute_loss(obs, torch.randn(3, cfg.horizon, cfg.action_dim))
+    assert loss.dim() == 0 and torch.isfinite(loss)
+    loss.backward()
+    assert all(p.grad is not None for p in model.parameters()), "every parameter of an enabled part gets a gradient"
+    for method in ("ddim", "ddpm"):
+        a = model.predict_action(obs, num_steps=4, method=method)
+        assert a.shape == (3, cfg.horizon, cfg.action_dim) and torch.isfinite(a).all()
+
+
+def test_planner_switched_off_modality_has_no_parameters():
+    full = planner.DAP(_planner_small())
+
+    def count(m, prefix):
+        return sum(p.numel() for n, p in m.named_parameters() if n.startswith(prefix))
+    for flag, prefixes in [("use_rgb", ["rgb_cnn"]), ("use_depth", ["depth_cnn"]), ("use_layout", ["layout_cnn"]),
+                           ("use_tracks", ["track_mlp", "track_view"])]:
+        off = planner.DAP(_planner_small(**{flag: False}))
+        for p in prefixes:
+            assert count(full, p) > 0 and count(off, p) == 0, (flag, p)
+    no_img = planner.DAP(_planner_small(use_rgb=False, use_depth=False, use_layout=False))
+    assert count(no_img, "token_mlp") == 0 and count(no_img, "spatial_pos") == 0
+    # the token MLP only sees the enabled modalities' channels
+    assert count(planner.DAP(_planner_small(**planner.VARIANTS["dp"])), "token_mlp") < count(full, "token_mlp")
+    # and a switched-off modality is not even asked for
+    dp = planner.DAP(_planner_small(**planner.VARIANTS["dp"]))
+    assert set(dp.expected_shapes()) == {"rgb", "proprio"}
+
+
+def test_planner_presets():
+    paper, cpu = planner.PlannerConfig.paper(), planner.PlannerConfig.cpu(proprio_dim=17)
+    assert (paper.image_size, paper.grid, paper.width, paper.layers, paper.num_train_steps) == (128, 8, 128, 7, 100)
+    assert (cpu.views, cpu.n_obs_steps, cpu.horizon, cpu.n_action_steps, cpu.action_dim) == (2, 2, 16, 8, 7)
+    assert cpu.proprio_dim == 17 and cpu.ema_power == 0.75 and cpu.ema_max == 0.9999
+    with pytest.raises(ValueError, match="unknown PlannerConfig field"):
+        planner.PlannerConfig.cpu(widht=3)
+    with pytest.raises(ValueError, match="at least one"):
+        planner.PlannerConfig.cpu(use_rgb=False, use_depth=False, use_layout=False, use_tracks=False)
+
+
+# ------------------------------------------------------------------------------------------------------- scheduler
+def test_planner_scheduler_matches_diffusers_numbers():
+    sch = planner.NoiseScheduler(100)
+    acp = sch.alphas_cumprod
+    assert acp.shape == (100,) and acp.dtype == torch.float32
+    # squaredcos_cap_v2: alpha_bar(t) = cos²((t/T + s)/(1 + s)·π/2) / alpha_bar(0), s = 0.008
+    f = lambda x: math.cos((x + 0.008) / 1.008 * math.pi / 2) ** 2   # noqa: E731
+    for t in (0, 10, 50, 98):
+        assert acp[t].item() == pytest.approx(f((t + 1) / 100) / f(0), rel=1e-4)
+    assert 0 < acp[-1] < 1e-3 and (acp[1:] < acp[:-1]).all()
+    assert sch.timesteps(16) == [i * 6 for i in reversed(range(16))]   # leading spacing, steps_offset 0
+    assert sch.timesteps(100) == list(reversed(range(100)))
+    with pytest.raises(ValueError, match="num_steps"):
+        sch.timesteps(101)
+
+
+def test_planner_add_noise_closed_form_marginal():
+    sch = planner.NoiseScheduler(100)
+    g = torch.Generator().manual_seed(0)
+    n = 40000
+    x0 = torch.full((n, 3), 0.7)
+    for t in (5, 40, 90):
+        xt = sch.add_noise(x0, torch.randn(n, 3, generator=g), torch.full((n,), t))
+        a = sch.alphas_cumprod[t]
+        assert xt.mean().item() == pytest.approx((a.sqrt() * 0.7).item(), abs=0.01)
+        assert xt.var().item() == pytest.approx((1 - a).item(), rel=0.03)
+
+
+def _planner_oracle(x0):
+    """eps_fn that returns the true noise of x_t given the known x0: eps = (x_t − sqrt(ᾱ)x0)/sqrt(1−ᾱ)."""
+    acp = planner.NoiseScheduler(100).alphas_cumprod
+
+    def eps_fn(x, t):
+        assert t.dtype == torch.long and t.shape == (x.shape[0],)
+        a = acp[t].view(-1, 1, 1)
+        return (x - a.sqrt() * x0) / (1 - a).sqrt()
+    return eps_fn
+
+
+def test_planner_oracle_recovers_x0_ddpm_and_ddim():
+    sch = planner.NoiseScheduler(100)
+    g = torch.Generator().manual_seed(1)
+    x0 = torch.rand(8, 16, 7, generator=g) * 1.8 - 0.9
+    for method, steps in [("ddpm", 100), ("ddim", 16), ("ddim", 100), ("ddim", 7), ("ddpm", 10)]:
+        out = sch.sample(_planner_oracle(x0), torch.randn(8, 16, 7, generator=g), steps, method, generator=g)
+        assert (out - x0).abs().max() < 1e-3, (method, steps)
+
+
+def test_planner_ddim_deterministic_and_ddpm_stochastic():
+    sch = planner.NoiseScheduler(100)
+    eps_fn = lambda x, t: 0.5 * x   # noqa: E731  (any fixed function)
+    xT = torch.randn(4, 16, 7, generator=torch.Generator().manual_seed(2))
+    a = sch.sample(eps_fn, xT, 16, "ddim", generator=torch.Generator().manual_seed(3))
+    b = sch.sample(eps_fn, xT, 16, "ddim", generator=torch.Generator().manual_seed(4))
+    assert torch.equal(a, b)
+    c = sch.sample(eps_fn, xT, 16, "ddpm", generator=torch.Generator().manual_seed(3))
+    d = sch.sample(eps_fn, xT, 16, "ddpm", generator=torch.Generator().manual_seed(4))
+    assert not torch.allclose(c, d)
+    with pytest.raises(ValueError, match="method"):
+        sch.sample(eps_fn, xT, 16, "euler")
+
+
+# -------------------------------------------------------------------------------------------------------- learning
+def _planner_toy_data(n, g, horizon=8, action_dim=2):
+    """The condition is the direction the tracked points move (right, left, down); its chunk is a fixed smooth
+    curve, and for condition 2 one of two mirrored curves at random (bimodal). Actions in real units (~0.05)."""
+    k = torch.linspace(0, 1, horizon)[:, None]
+    d = torch.arange(action_dim)[None].float()
+    curve = lambda phase, amp: amp * torch.sin(2 * math.pi * (k * 0.7 + d * 0.13 + phase))  # noqa: E731
+    modes = torch.stack([curve(0.0, 0.05), curve(0.5, 0.05), curve(0.25, 0.04), -curve(0.25, 0.04)])
+    cond = torch.randint(0, 3, (n,), generator=g)
+    which = torch.where(cond == 2, 2 + torch.randint(0, 2, (n,), generator=g), cond)
+    actions = modes[which] + 0.002 * torch.randn(n, horizon, action_dim, generator=g)
+    start = torch.rand(n, 1, 1, 4, 1, 2, generator=g) * 0.5 + 0.25
+    step = torch.tensor([[0.2, 0.0], [-0.2, 0.0], [0.0, 0.2]])[cond].view(n, 1, 1, 1, 1, 2)
+    tracks = (start + step * torch.linspace(0, 1, 16).view(1, 1, 1, 1, 16, 1)).expand(n, 2, 1, 4, 16, 2)
+    return {"tracks": tracks.contiguous()}, actions, cond, modes
+
+
+def test_planner_learns_conditional_and_bimodal_chunks():
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
+    cfg = planner.PlannerConfig.cpu(views=1, use_rgb=False, use_depth=False, use_layout=False, use_tracks=True,
+                                    n_points=4, horizon=8, n_action_steps=4, action_dim=2, proprio_dim=0, width=64,
+                                    heads=4, layers=1, mlp_ratio=2, down_dims=(32, 64), step_embed_dim=32,
+                                    lr=3e-3, warmup=20)
+    model = planner.DAP(cfg)
+    obs, actions, _, _ = _planner_toy_data(2048, g)
+    model.set_normalizer(actions)
+    steps = 250
+    opt, sched = planner.make_optimizer(model, total_steps=steps)
+    losses = []
+    for _ in range(steps):
+        idx = torch.randint(0, 2048, (128,), generator=g)
+        losses.append(planner.train_step(model, None, opt, sched, {"tracks": obs["tracks"][idx]}, actions[idx]))
+    first, last = sum(losses[:10]) / 10, sum(losses[-30:]) / 30
+    assert last < 0.3 * first, (first, last)
+
+    n = 150
+    test_obs, _, cond, modes = _planner_toy_data(n, torch.Generator().manual_seed(7))
+    pred = model.predict_action(test_obs, num_steps=16, method="ddim", generator=torch.Generator().manual_seed(1))
+    norm = model.normalize_actions
+    dist = ((norm(pred)[:, None] - norm(modes)[None]) ** 2).mean(dim=(-1, -2)).sqrt()   # (n, 4) RMS, in [-1, 1] units
+    is_right = torch.where(cond[:, None] == 2, torch.tensor([False, False, True, True]),
+                           torch.nn.functional.one_hot(cond, 4).bool())
+    right = torch.where(cond[:, None] == 2, dist[:, 2:], dist[torch.arange(n), cond][:, None].expand(n, 2))
+    nearest = right.min(dim=1).values
+    nearest_wrong = dist.masked_fill(is_right, float("inf")).min(dim=1).values
+    # a wrong mode is ~1.25 away and the mean chunk (what a condition-blind regressor gives) ~0.7
+    assert nearest.median() < 0.35, nearest
+    assert (nearest < 0.5 * nearest_wrong).float().mean() > 0.6, (nearest, nearest_wrong)
+    hit = right[cond == 2].argmin(dim=1)
+    assert (hit == 0).float().mean() > 0.2 and (hit == 1).float().mean() > 0.2, hit
+
+
+# ------------------------------------------------------------------------------------------------------- bad input
+def test_planner_bad_shapes_raise_clear_errors():
+    cfg = _planner_small()
+    model = planner.DAP(cfg)
+    obs = _planner_obs(cfg, 2)
+    bad_views = dict(obs, rgb=torch.rand(2, 2, 3, 3, 32, 32))
+    with pytest.raises(ValueError, match=r"obs\['rgb'\]: expected shape \(2, 2, 2, 3, H, W\).*got \(2, 2, 3, 3, 32, 32\)"):
+        model.encode(bad_views)
+    with pytest.raises(ValueError, match=r"obs\['rgb'\].*torch.uint8"):
+        model.encode(dict(obs, rgb=(obs["rgb"] * 255).to(torch.uint8)))
+    with pytest.raises(ValueError, match=r"obs\['tracks'\]: expected shape \(2, 2, 2, 4, 16, 2\)"):
+        model.encode(dict(obs, tracks=torch.rand(2, 2, 2, 5, 16, 2)))
+    with pytest.raises(ValueError, match=r"obs\['depth'\]: expected shape \(2, 2, 2, 8, h, w\)"):
+        model.encode(dict(obs, depth=torch.rand(2, 2, 2, 3, 8, 8)))
+    with pytest.raises(ValueError, match=r"obs\['proprio'\]: expected shape \(2, 2, 5\)"):
+        model.encode(dict(obs, proprio=torch.rand(3, 2, 5)))   # batch disagrees with rgb's
+    with pytest.raises(ValueError, match=r"obs\['layout'\] .*got nothing|obs\['layout'\]: expected.*got nothing"):
+        model.encode({k: v for k, v in obs.items() if k != "layout"})
+    with pytest.raises(ValueError, match=r"actions: expected shape \(B, 16, 7\)"):
+        model.compute_loss(obs, torch.rand(2, 8, 7))
+    with pytest.raises(ValueError, match="proprio"):
+        model.set_normalizer(torch.rand(10, 7), torch.rand(10, 4))
+
+
+def test_planner_state_dict_roundtrip_and_foreign_refused():
+    cfg = _planner_small()
+    model = planner.DAP(cfg)
+    model.set_normalizer(torch.rand(50, 7) * 3, torch.rand(50, 5))
+    buf = io.BytesIO()
+    torch.save(model.state_dict(), buf)
+    buf.seek(0)
+    sd = torch.load(buf, weights_only=True)
+    other = planner.DAP(cfg)
+    other.load_state_dict(sd)
+    assert torch.equal(other.action_scale, model.action_scale)          # the normaliser travels with the weights
+    assert torch.equal(other.proprio_offset, model.proprio_offset)
+    obs = _planner_obs(cfg, 2)
+    g = lambda: torch.Generator().manual_seed(5)   # noqa: E731
+    assert torch.allclose(model.predict_action(obs, 4, generator=g()), other.predict_action(obs, 4, generator=g()))
+    with pytest.raises(ValueError, match=r"another config: width 32 \(file\) vs 64 \(model\)"):
+        planner.DAP(_planner_small(width=64)).load_state_dict(sd)
+    with pytest.raises(ValueError, match="use_rgb True .file. vs False .model."):
+        planner.DAP(_planner_small(use_rgb=False)).load_state_dict(sd)
+    with pytest.raises(ValueError, match="not a planner.DAP state_dict"):
+        model.load_state_dict({k: v for k, v in sd.items() if k != "_extra_state"})
+    # training-only fields may differ
+    planner.DAP(_planner_small(lr=1.0, n_action_steps=4)).load_state_dict(sd)
+
+
+def test_planner_normalizer_maps_to_unit_range():
+    model = planner.DAP(_planner_small())
+    a = torch.rand(100, 16, 7) * torch.tensor([0.1, 0.1, 0.1, 0.5, 0.5, 0.5, 2.0]) - 0.05
+    a[..., 5] = 0.3                                                                  # a constant dimension
+    model.set_normalizer(a, torch.randn(100, 5))
+    n = model.normalize_actions(a)
+    assert n[..., :5].min() == pytest.approx(-1, abs=1e-5) and n[..., :5].max() == pytest.approx(1, abs=1e-5)
+    assert torch.allclose(n[..., 5], torch.zeros(()))                                # centred, not blown up
+    assert torch.allclose(model.unnormalize_actions(n), a, atol=1e-6)
+
+
+def test_planner_ema_decay_schedule():
+    model = planner.DAP(_planner_small())
+    ema = planner.EMA(model, 0.75, 0.9999)
+    decays = []
+    for _ in range(4):
+        decays.append(ema.decay())
+        ema.update(model)
+    assert decays[:2] == [0.0, 0.0] and decays[2] == pytest.approx(1 - 2 ** -0.75) and decays[3] == pytest.approx(1 - 3 ** -0.75)
+    ema.updates = 10 ** 9
+    assert ema.decay() == 0.9999
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+    before = [p.clone() for p in ema.model.parameters()]
+    ema.update(model)
+    for b, e, p in zip(before, ema.model.parameters(), model.parameters()):
+        assert torch.allclose(e, 0.9999 * b + 0.0001 * p, atol=1e-6)
+
+
+def test_planner_lr_warmup_then_cosine():
+    model = planner.DAP(_planner_small(lr=1e-3, warmup=10))
+    opt, sched = planner.make_optimizer(model, total_steps=110)
+    lrs = []
+    for _ in range(110):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert lrs[0] == pytest.approx(1e-4) and lrs[9] == pytest.approx(1e-3)
+    assert lrs[60] == pytest.approx(0.5e-3, rel=0.02) and lrs[-1] < 1e-5
+    assert isinstance(opt, torch.optim.AdamW) and opt.param_groups[0]["betas"] == (0.95, 0.999)
+
+
+# ---------------------------------------------------------------------------------------------------------- policy
+class _PlannerSpy(planner.DAP):
+    """Records the observations each plan sees; its chunk is 0, 1, 2, ... so the executed slice is visible."""
+
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        self.seen = []
+
+    def predict_action(self, obs, num_steps=16, method="ddim", generator=None):
+        self.seen.append({k: v.clone() for k, v in obs.items()})
+        n = len(self.seen)
+        return (torch.arange(self.cfg.horizon).float()[None, :, None] + 100 * n).expand(1, -1, self.cfg.action_dim)
+
+
+def test_planner_policy_history_and_queue():
+    cfg = _planner_small(**planner.VARIANTS["dp"], n_action_steps=8)
+    spy = _PlannerSpy(cfg)
+    pol = planner.Policy(spy, num_steps=4)
+
+    def step(i):
+        return {"rgb": torch.full((2, 3, 8, 8), float(i)), "proprio": torch.full((5,), float(i))}
+    out = [pol.act(step(i)) for i in range(10)]
+    assert all(a.shape == (7,) for a in out)
+    assert len(spy.seen) == 2                                     # replanned after n_action_steps = 8 actions
+    assert [a[0].item() for a in out[:8]] == [100 + 1 + j for j in range(8)]   # pred[To-1 : To-1+8]
+    assert out[8][0].item() == 201
+    first, second = spy.seen
+    assert first["rgb"].shape == (1, 2, 2, 3, 8, 8)
+    assert first["rgb"][0, 0].eq(0).all() and first["rgb"][0, 1].eq(0).all()   # first frame duplicated at reset
+    assert second["rgb"][0, 0].eq(7).all() and second["rgb"][0, 1].eq(8).all()  # the last To steps
+    assert second["proprio"][0, :, 0].tolist() == [7.0, 8.0]
+    pol.reset()
+    pol.act(step(50))
+    assert len(spy.seen) == 3 and spy.seen[2]["rgb"].eq(50).all()
+    with pytest.raises(ValueError, match=r"obs\['rgb'\]: expected shape \(2, 3, H, W\)"):
+        pol.act({"rgb": torch.rand(1, 2, 3, 8, 8), "proprio": torch.rand(5)})
+
+
+def test_planner_policy_resolves_lazy_steps_only_when_planning():
+    cfg = _planner_small(**planner.VARIANTS["dp"], n_action_steps=8)
+    spy = _PlannerSpy(cfg)
+    pol = planner.Policy(spy, num_steps=4)
+    calls = []
+
+    def lazy(i):
+        def f():
+            calls.append(i)
+            return {"rgb": torch.full((2, 3, 8, 8), float(i)), "proprio": torch.full((5,), float(i))}
+        return f
+    out = [pol.act(lazy(i)) for i in range(17)]
+    assert calls == [0, 7, 8, 15, 16]            # plans at steps 0, 8, 16 read steps (0, 0), (7, 8), (15, 16)
+    assert spy.seen[1]["rgb"][0, 0].eq(7).all() and spy.seen[1]["rgb"][0, 1].eq(8).all()
+    assert [a[0].item() for a in out[8:16]] == [200 + 1 + j for j in range(8)]
+
+
+def test_planner_policy_runs_real_model():
+    torch.manual_seed(0)
+    cfg = _planner_small()
+    pol = planner.Policy(planner.DAP(cfg), num_steps=2, generator=torch.Generator().manual_seed(0))
+    obs = {k: v[0, 0] for k, v in _planner_obs(cfg, 1).items()}
+    acts = torch.stack([pol.act(obs) for _ in range(9)])
+    assert acts.shape == (9, 7) and torch.isfinite(acts).all()
+
+
+def test_planner_bench_keys():
+    r = planner.bench(_planner_small(), batch=4, repeats=1)
+    assert set(r) >= {"params", "train_samples_per_s", "chunk_ms_ddim16", "chunk_ms_ddpm100", "threads"}
+    assert r["params"] > 0 and r["train_samples_per_s"] > 0 and r["chunk_ms_ddpm100"] > 0
+
+
+# ==============================================================================================================
+# ssi
+
+ROOT = os.path.dirname(os.path.abspath(__file__))
+
+
+TINY = ["--suite", "goal", "--tasks", "2", "--demos", "2", "--perception-demos", "3", "--perception-steps", "20"]
+
+
+def _cli(args, cwd, timeout=600, module=("ssi.py",)):
+    env = {**os.environ, "OMP_NUM_THREADS": "2", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    return subprocess.run([sys.executable, *[os.path.join(ROOT, m) if m.endswith(".py") else m for m in module],
+                           *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def _ssi_tiny_run(tmp_path_factory):
+    """The issue's tiny end-to-end run through the CLI: train (all stages) then eval."""
+    cwd = tmp_path_factory.mktemp("e2e")
+    r = _cli(["train", *TINY, "--steps", "20", "--out", "runs/tiny"], cwd)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return cwd
+
+
+def test_ssi_text_features_deterministic_and_word_sensitive():
+    a, ma = ssi.text_features(["put the red cube on the plate", "open the drawer"])
+    b, _ = ssi.text_features(["put the red cube on the plate", "open the drawer"])
+    assert torch.equal(a, b) and a.shape == (2, 7, ssi.TEXT_DIM)
+    assert ma.tolist() == [[True] * 7, [True] * 3 + [False] * 4]
+    c, _ = ssi.text_features(["put the blue cube on the plate"])
+    d = (a[0] - c[0]).norm(dim=-1)
+    assert d[2] > 0.5 and float(d[[0, 1, 3, 4, 5, 6]].max()) == 0.0   # only the changed word moves
+    with pytest.raises(ValueError, match="non-empty"):
+        ssi.text_features([""])
+
+
+def test_ssi_eval_seeds_never_overlap_demo_seeds():
+    demo = {ssi.demo_seed(k, i, s) for k in range(10) for i in range(1000) for s in range(3)}
+    ev = {ssi.eval_seed(k, i, s) for k in range(10) for i in range(1000) for s in range(3)}
+    assert len(demo) == len(ev) == 30000 and not demo & ev
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["collect", "--suite", "nope"], "'nope'"),
+    (["collect", "--episodes", "-3"], "'-3'"),
+    (["train", "--variant", "bad"], "'bad'"),
+    (["collect", "--robot", "r2d2"], "'r2d2'"),
+    (["eval", "--run", "runs/missing"], "runs/missing"),
+])
+def test_ssi_cli_bad_input_is_one_line_exit_2(args, needle, tmp_path):
+    r = _cli(args, tmp_path, timeout=120)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr
+
+
+def test_ssi_bad_choice_names_valid_choices(tmp_path):
+    r = _cli(["collect", "--suite", "nope"], tmp_path, timeout=120)
+    assert all(s in r.stderr for s in sim.SUITES)
+
+
+def test_ssi_end_to_end_train_and_eval(_ssi_tiny_run):
+    run = _ssi_tiny_run / "runs" / "tiny"
+    for f in ("config.json", "depth.pt", "layout.pt", "motion.pt", "planner.pt", "log.jsonl", "loss.png"):
+        assert (run / f).exists(), f
+    cfg = json.loads((run / "config.json").read_text())
+    assert {"train", "depth", "layout", "motion", "planner", "commit"} <= set(cfg)
+    r = _cli(["eval", "--run", "runs/tiny", "--episodes", "1"], _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "| **mean** |" in r.stdout
+    res = json.loads((run / "eval-0.json").read_text())
+    assert len(res["tasks"]) == 2 and 0.0 <= res["mean"] <= 1.0 and res["episodes"] == 1
+    assert any(f.startswith("goal-ssi-0-") for f in os.listdir(_ssi_tiny_run / "results"))
+
+
+def test_ssi_resume_continues_where_it_stopped(_ssi_tiny_run):
+    run = _ssi_tiny_run / "runs" / "tiny"
+    before = ssi.load_file(str(run / "checkpoint.pt"))
+    assert before["step"] == 20
+    r = _cli(["train", "--out", "runs/tiny", "--resume", "--steps", "30"], _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    after = ssi.load_file(str(run / "checkpoint.pt"))
+    assert after["step"] == 30 and after["ema_updates"] == before["ema_updates"] + 10
+    steps = [row["step"] for row in ssi.RunLog(str(run / "log.jsonl")).rows() if row.get("stage") == "planner"]
+    assert steps == [0, 19, 29]              # logged every 50 steps and at the end; nothing was redone
+
+
+def test_ssi_existing_run_without_resume_is_refused(_ssi_tiny_run):
+    r = _cli(["train", *TINY, "--steps", "20", "--out", "runs/tiny"], _ssi_tiny_run)
+    assert r.returncode == 2 and "--resume" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_ssi_foreign_or_truncated_weights_are_one_line_errors(_ssi_tiny_run, tmp_path):
+    import shutil
+    bad = tmp_path / "bad"
+    shutil.copytree(_ssi_tiny_run / "runs" / "tiny", bad)
+    (bad / "planner.pt").write_bytes((bad / "planner.pt").read_bytes()[:100])
+    r = _cli(["eval", "--run", str(bad), "--episodes", "1"], _ssi_tiny_run)
+    assert r.returncode == 2 and "planner.pt" in r.stderr and "Traceback" not in r.stderr
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("touch pwned",))
+    torch.save({"config": {}, "state_dict": Evil()}, bad / "depth.pt")
+    r = _cli(["eval", "--run", str(bad), "--episodes", "1"], tmp_path)
+    assert r.returncode == 2 and not (tmp_path / "pwned").exists()
+
+
+def test_ssi_ddp_smoke_two_gloo_processes(_ssi_tiny_run):
+    r = _cli(["--nproc_per_node", "2", os.path.join(ROOT, "ssi.py"), "train", *TINY, "--stage", "planner",
+              "--steps", "4", "--batch", "8", "--out", "runs/ddp"], _ssi_tiny_run,
+             module=("-m", "torch.distributed.run", "--standalone"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    ck = ssi.load_file(str(_ssi_tiny_run / "runs" / "ddp" / "checkpoint.pt"))
+    assert ck["step"] == 4
+
+
+def test_ssi_results_table_marks_missing_cells(tmp_path):
+    for variant, seed, mean in (("ssi", 0, 0.9), ("ssi", 1, 0.8), ("dp", 0, 0.5)):
+        ssi.write_result({"suite": "goal", "variant": variant, "seed": seed, "commit": "abc", "mean": mean},
+                         str(tmp_path))
+    ssi.write_result({"suite": "spatial", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.7}, str(tmp_path))
+    table = ssi.results_table(str(tmp_path))
+    assert "| ssi | 70.0 (n=1) | 85.0 ± 7.1 (n=2) |" in table
+    assert "| dp | — | 50.0 (n=1) |" in table
