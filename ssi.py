@@ -247,11 +247,11 @@ class TrainConfig:
     variant: str = "ssi"
     preset: str = "cpu"
     seed: int = 0
-    steps: int = 2000               # planner optimisation steps (~20 min at batch 64 on 2 cores)
+    steps: int = 1500               # planner optimisation steps (~15 min at batch 64 on 2 cores)
     batch: int = 64
     depth_steps: int = 800
-    layout_steps: int = 1000
-    motion_steps: int = 2000
+    layout_steps: int = 400         # 8 phrases a frame: ~0.6 s a step here, the dearest perception stage
+    motion_steps: int = 1200
     perception_batch: int = 32
     frame_stride: int = 4           # perception trains on every 4th frame: neighbours are near-duplicates
     motion_stride: int = 2          # track windows start every 2nd frame
@@ -873,7 +873,7 @@ def cmd_train(a) -> int:
                 print(f"expert success: {kept}/{tried}")
             elif stage in ("depth", "layout", "motion"):
                 run_perception_stage(stage, tc, cfgs, data, tasks, device)
-        if "planner" in stages:
+        if "planner" in stages and reads_ssi(cfgs["planner"]):
             for name in ("depth", "layout", "motion"):
                 src = os.path.join(perception_dir(tc, len(tasks)), f"{name}.pt")
                 if not os.path.exists(src):
@@ -883,11 +883,11 @@ def cmd_train(a) -> int:
     barrier()
     if "planner" in stages:
         pcfg = cfgs["planner"]
-        reads_ssi = pcfg.use_depth or pcfg.use_layout or pcfg.use_tracks
-        cache_path = os.path.join(perception_dir(tc, len(tasks)), f"ssi-{sampling_of(tc.variant) if reads_ssi else 'rgb'}"
+        ssi_on = reads_ssi(pcfg)
+        cache_path = os.path.join(perception_dir(tc, len(tasks)), f"ssi-{sampling_of(tc.variant) if ssi_on else 'rgb'}"
                                                                   f"-d{tc.demos}-s{tc.seed}-{pcfg.image_size}.pt")
         if rank == 0 and not os.path.exists(cache_path):
-            composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if reads_ssi else None
+            composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if ssi_on else None
             atomic_save(build_ssi_cache(composer, demo_files(data, tc.suite, tasks, tc.demos), tc.suite, pcfg,
                                         device, tc.seed), cache_path)
         barrier()
@@ -901,6 +901,11 @@ def cmd_train(a) -> int:
     return 0
 
 
+def reads_ssi(pcfg) -> bool:
+    """False for a planner of RGB and proprio only (dp): it needs no perception module at all."""
+    return pcfg.use_depth or pcfg.use_layout or pcfg.use_tracks
+
+
 def sampling_of(variant: str) -> str:
     return "uniform" if variant == "uniform" else "hybrid"
 
@@ -910,12 +915,12 @@ def sampling_of(variant: str) -> str:
 # `eval`: closed-loop rollouts on initial states no demonstration started from. Perception runs lazily: only for
 # the To frames each plan uses (every n_action_steps), not for every control step.
 
-def perceive(composer: PerceptionComposer, obs: dict, phrases: list[str], pcfg, g, device) -> tuple[dict, dict]:
+def perceive(composer: PerceptionComposer | None, obs: dict, phrases: list[str], pcfg, g, device) -> tuple[dict, dict]:
     """One env observation → (the planner's obs step without (B, To) dims, the raw SSI for drawing)."""
     import torch.nn.functional as F
     x = _float_frames(obs["rgb"][None], device)                             # (1, V, 3, H, W)
     rgb = F.interpolate(x[0], size=(pcfg.image_size,) * 2, mode="bilinear", antialias=True)
-    if not (pcfg.use_depth or pcfg.use_layout or pcfg.use_tracks):         # dp reads RGB + proprio only
+    if not reads_ssi(pcfg):                                                # dp reads RGB + proprio only
         return planner_obs(rgb, None, None, None, None, obs["proprio"].to(device), pcfg, x.shape[-1]), {}
     ssi = composer(x, [obs["instruction"]], [phrases], generator=g)
     step = planner_obs(rgb, ssi["depth"][0], ssi["boxes"][0], ssi["scores"][0], ssi["tracks"][0],
@@ -987,7 +992,7 @@ def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig
 def evaluate(run: str, episodes: int, seed: int, device, video: bool = False) -> dict:
     from tqdm import tqdm
     tc, cfgs = load_config(run)
-    composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device)
+    composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if reads_ssi(cfgs["planner"]) else None
     model = planner.DAP(cfgs["planner"])
     model.load_state_dict(load_file(os.path.join(run, "planner.pt"), "planner weights"))
     model.to(device).eval()

@@ -25,6 +25,19 @@ import sim
 import ssi
 
 
+def _hashed_text(texts, dim=64):
+    """The module tests' own text stand-in (hashed word vectors, no positions), so that they test the module and
+    not ssi.text_features; their learning margins were measured with these vectors."""
+    words = [t.lower().split() for t in texts]
+    L = max(len(w) for w in words)
+    out, mask = torch.zeros(len(texts), L, dim), torch.zeros(len(texts), L, dtype=torch.bool)
+    for b, ws in enumerate(words):
+        for i, w in enumerate(ws):
+            g = torch.Generator().manual_seed(int.from_bytes(hashlib.sha256(w.encode()).digest()[:8], "little") >> 1)
+            out[b, i], mask[b, i] = torch.randn(dim, generator=g) / dim ** 0.5, True
+    return out, mask
+
+
 # ==============================================================================================================
 # sim
 
@@ -606,18 +619,6 @@ _LAYOUT_PHRASES = [f"{c} {s}" for c in _LAYOUT_COLOURS for s in ("cube", "can")]
 _LAYOUT_VOCAB = _LAYOUT_PHRASES + ["gripper"]
 
 
-def _layout_text(texts, dim=64):
-    """Stand-in for ssi.text_features: hashed word vectors (the test must not depend on ssi.py)."""
-    words = [t.split() for t in texts]
-    L = max(len(w) for w in words)
-    out, mask = torch.zeros(len(texts), L, dim), torch.zeros(len(texts), L, dtype=torch.bool)
-    for b, ws in enumerate(words):
-        for i, w in enumerate(ws):
-            g = torch.Generator().manual_seed(int.from_bytes(hashlib.sha256(w.encode()).digest()[:8], "little") >> 1)
-            out[b, i], mask[b, i] = torch.randn(dim, generator=g) / dim ** 0.5, True
-    return out, mask
-
-
 def _layout_scenes(n, size, seed):
     """n textured frames with 2-4 non-overlapping cubes (squares) / cans (discs), often two of the same phrase, and
     usually a grey two-finger gripper. Returns frames (n,3,size,size) and a target table over _LAYOUT_VOCAB:
@@ -675,7 +676,7 @@ def _layout_trained():
     """Trains on 200 synthetic 64² frames, 8 frames × all 9 phrases a step (absent phrases are negatives)."""
     torch.manual_seed(0)
     frames, boxes, valid = _layout_scenes(200, 64, seed=0)
-    text, mask = _layout_text(_LAYOUT_VOCAB)
+    text, mask = _hashed_text(_LAYOUT_VOCAB)
     model = layout.Localiser(layout.LayoutConfig(image_size=64))
     opt = torch.optim.AdamW(model.parameters(), lr=4e-3, weight_decay=1e-4)
     g = torch.Generator().manual_seed(0)
@@ -691,7 +692,7 @@ def test_layout_training_beats_prior_box(_layout_trained):
     model, train_boxes = _layout_trained
     frames, boxes, valid = _layout_scenes(60, 64, seed=1)
     f, p = _layout_rows(valid)
-    text, mask = _layout_text(_LAYOUT_VOCAB)
+    text, mask = _hashed_text(_LAYOUT_VOCAB)
     pred, scores = model.detect(frames[f], text[p], mask[p], max_boxes=8)
     got = layout.box_metrics(pred, scores, boxes[f, p], valid[f, p])
     # Trivial baseline: the mean training box, once per row, fully confident.
@@ -705,7 +706,7 @@ def test_layout_training_beats_prior_box(_layout_trained):
 def test_layout_phrase_decides_what_is_found(_layout_trained):
     model, _ = _layout_trained
     frames, boxes, valid = _layout_scenes(60, 64, seed=2)
-    text, mask = _layout_text(_LAYOUT_VOCAB)
+    text, mask = _hashed_text(_LAYOUT_VOCAB)
     pred, _ = model.detect(frames, text.expand(60, -1, -1, -1), mask.expand(60, -1, -1), max_boxes=8)
     top = pred[:, :, 0]                                                   # (frames, phrases, 4)
     own, other = [], []
@@ -726,7 +727,7 @@ def test_layout_phrase_decides_what_is_found(_layout_trained):
 def test_layout_multi_phrase_detect_matches_rows(_layout_trained):
     model, _ = _layout_trained
     frames = _layout_scenes(2, 64, seed=3)[0]
-    text, mask = _layout_text(["red cube", "gripper", "blue can"])
+    text, mask = _hashed_text(["red cube", "gripper", "blue can"])
     b4, s4 = model.detect(frames, text.expand(2, -1, -1, -1), mask.expand(2, -1, -1), max_boxes=5)
     assert b4.shape == (2, 3, 5, 4) and s4.shape == (2, 3, 5)
     for p in range(3):
@@ -840,7 +841,7 @@ def test_layout_train_step_one_phrase_a_row_and_negatives():
     torch.manual_seed(0)
     model = layout.Localiser(layout.LayoutConfig(image_size=32))
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    text, mask = _layout_text(["red cube", "gripper", "blue can"])
+    text, mask = _hashed_text(["red cube", "gripper", "blue can"])
     boxes = torch.tensor([[[4.0, 4, 12, 12], [0, 0, 0, 0]]] * 3)
     valid = torch.tensor([[True, False], [False, False], [True, True]])
     losses = [layout.train_step(model, opt, torch.rand(3, 3, 32, 32), text, mask, boxes, valid) for _ in range(2)]
@@ -887,18 +888,6 @@ _MOTION_COLOURS = {"red": (0.95, 0.1, 0.1), "green": (0.1, 0.85, 0.1), "blue": (
 _MOTION_DIRS = {"left": (-1.0, 0.0), "right": (1.0, 0.0), "up": (0.0, -1.0), "down": (0.0, 1.0)}
 
 
-def _motion_text(texts, dim=64):
-    """Stand-in for ssi.text_features: hashed word vectors (deterministic, parameter-free)."""
-    toks = [t.lower().split() for t in texts]
-    L = max(len(t) for t in toks)
-    out, mask = torch.zeros(len(texts), L, dim), torch.zeros(len(texts), L, dtype=torch.bool)
-    for b, words in enumerate(toks):
-        for i, w in enumerate(words):
-            g = torch.Generator().manual_seed(int.from_bytes(hashlib.sha256(w.encode()).digest()[:8], "little") >> 1)
-            out[b, i], mask[b, i] = torch.randn(dim, generator=g) / dim ** 0.5, True
-    return out, mask
-
-
 def _motion_toy_batch(B, gen, size=64, speed=1.0, wrong=False):
     """Three coloured squares; the instruction names one and a direction; only that square moves (speed px/step).
 
@@ -932,7 +921,7 @@ def _motion_toy_batch(B, gen, size=64, speed=1.0, wrong=False):
         inside = ((start * size >= torch.tensor([x, y])) & (start * size < torch.tensor([x + 10, y + 10]))).all(1)
         step = torch.tensor(_MOTION_DIRS[dirs[d]]) * speed / size
         tracks.append(start[:, None] + inside[:, None, None] * step * torch.arange(H)[None, :, None])
-    text, mask = _motion_text(texts)
+    text, mask = _hashed_text(texts)
     tracks = torch.stack(tracks)
     return {"frames": frames.clamp(0, 1), "layout": layout, "text": text, "text_mask": mask, "tracks": tracks,
             "vis": torch.ones(tracks.shape[:3], dtype=torch.bool)}
@@ -1071,7 +1060,7 @@ def test_motion_action_free_data_path():
     win = motion.make_windows(episode["frames"], tracks, vis, horizon=16, stride=4)
     n = win["frames"].shape[0]
     assert win["tracks"].shape == (n, tracks.shape[1], 16, 2) and win["vis"].shape == (n, tracks.shape[1], 16)
-    text, mask = _motion_text([episode["instruction"]] * n)
+    text, mask = _hashed_text([episode["instruction"]] * n)
     batch = {**win, "layout": torch.zeros(n, 1, 64, 64), "text": text, "text_mask": mask}
     model = motion.TrackTransformer(motion.MotionConfig.cpu())
     assert isinstance(motion.train_step(model, motion.make_optimizer(model), batch), float)
