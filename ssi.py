@@ -1134,7 +1134,8 @@ def cmd_bench(a) -> int:
         for preset in ("paper", "cpu"):
             make = planner.PlannerConfig.paper if preset == "paper" else planner.PlannerConfig.cpu
             feat = (depth.DepthConfig.paper() if preset == "paper" else depth.DepthConfig.cpu()).feat_dim
-            r = planner.bench(make(proprio_dim=sim.PROPRIO_DIM, depth_channels=feat))
+            # one repeat of the paper preset: a DDPM-100 chunk alone takes seconds on this CPU
+            r = planner.bench(make(proprio_dim=sim.PROPRIO_DIM, depth_channels=feat), repeats=1 if preset == "paper" else 5)
             print(f"planner {preset}: {r['params'] / 1e6:.2f} M params, {r['train_samples_per_s']:.0f} train samples/s "
                   f"(batch 64), chunk {r['chunk_ms_ddim16']:.1f} ms DDIM-16, {r['chunk_ms_ddpm100']:.1f} ms DDPM-100")
             prefix = "planner_" if preset == "cpu" else "planner_paper_"
