@@ -106,6 +106,8 @@ class PlannerConfig:
             grid=4,                          # 16 spatial tokens per view instead of 64
             n_points=8,                      # 16 track tokens: 1 + 32 + 16 = 49 tokens per step (paper: 257)
             layers=2, heads=4, mlp_ratio=2,  # transformer 761 → 394 ms (3 → 2 layers, 65 → 49 tokens)
+            width=64,                        # whole ssi step 89 → 137 samples/s (1 thread): steps, not width, are
+                                             # what a 10-demo planner lacks on this CPU
             down_dims=(32, 64, 128),         # U-Net 392 → 153 ms; (48, 96, 192) costs 260 ms
             step_embed_dim=64,
             warmup=100,                      # short runs (a few thousand steps) cannot spend 500 on warm-up

@@ -23,7 +23,8 @@ its rotation matrix (6), gripper opening in metres (1), arm joint positions zero
 Suites (LIBERO's spirit): spatial (two identical red cubes, the instruction picks one by relation), object (pick the
 X, place it in the basket), goal (one scene, ten goals), long (ten two-stage tasks). Success = all goal predicates:
 On(a, b) = a above b, in contact, xy distance < 3 cm; In(a, container); drawer Open (> 12 cm) / Closed (< 1 cm);
-plate at the front; placed objects must be released (not touching the gripper). Layouts are random per (task, seed).
+plate at the front; placed objects must be released (not touching the gripper). Initial states as LIBERO: one
+nominal layout per task, every object jittered ±1.5 cm (cubes ±0.15 rad) per seed (SimConfig.init_jitter).
 Robots: panda (7-DoF, Franka kinematics), arx5 (6-DoF, X5 offsets, on a 16 cm pedestal, grasps tilted 0.5 rad so the
 short arm reaches the whole table), ur5, xarm7, kinova, viperx, hand (a floating skin-coloured two-finger hand).
 
@@ -69,6 +70,12 @@ class SimConfig:
     ik_iters: int = 2
     expert_noise: float = 0.03  # std of the noise added to the expert's translation actions
     settle_steps: int = 40      # physics steps after placing the objects
+    # LIBERO's initial states: each task has one nominal layout (drawn from its name) and every episode jitters each
+    # object inside a small region around it (LIBERO's bddl init regions are 2-5 cm boxes, yaw mostly fixed).
+    # Uniform over the table instead (init_jitter None), 10 demonstrations cannot cover the layouts: a diffusion
+    # planner on privileged object positions scored 0/10 on spatial_next_to_bowl (5/10 with ±2.5 cm jitter).
+    init_jitter: float | None = 0.015   # m, uniform ± per object around the nominal position
+    init_yaw_jitter: float = 0.15       # rad, ± around the nominal yaw of a cube
 
 
 CFG = SimConfig()
@@ -440,6 +447,7 @@ class Task:
     accept: object = None          # layout -> bool: the relation that makes the instruction true (spatial)
     region: dict = field(default_factory=dict)  # key -> (x0, x1, y0, y1)
     drawer: float = 0.0            # initial drawer opening (m)
+    layout_id: str = ""            # tasks with the same id share one nominal layout (LIBERO-goal); "" = the name
 
 
 def _o(kind, color="", key=None, phrase=None):
@@ -529,7 +537,7 @@ def _goal() -> list:
             ("can_in_bowl", "put the yellow can in the bowl", ["yellow can", "bowl"],
              [("in", "yellow_can", "bowl")], [("pick", "yellow_can", "bowl", "in")])]
     # (the goal scene has no room for a clear push lane beside the cabinet: pushed objects rarely matter there)
-    return [Task(f"goal_{n}", ins, objs, scene, g, p, region=reg) for n, ins, objs, g, p in spec]
+    return [Task(f"goal_{n}", ins, objs, scene, g, p, region=reg, layout_id="goal") for n, ins, objs, g, p in spec]
 
 
 def _long() -> list:
@@ -623,6 +631,7 @@ class Env:
         if self._home is None:
             self._home = _HOME_CACHE[robot] = self._solve_home()
         self._rng = random.Random(seed)
+        self._nominal = None
         self._t, self._expert = 0, None
 
     # ---------------------------------------------------------------- kinematics
@@ -696,8 +705,19 @@ class Env:
         return self._obs(), {"success": False, "task": self.task.name, "instruction": self.task.instruction}
 
     def _layout(self, rng) -> dict:
-        """Random non-overlapping object poses (x, y, z, yaw) satisfying the task's placement relations."""
-        t = self.task
+        """Object poses (x, y, z, yaw) of one episode: the task's nominal layout jittered (SimConfig.init_jitter)."""
+        j = self.cfg.init_jitter
+        if j is None:
+            return self._sample_layout(rng)
+        if self._nominal is None:   # spaced by an extra jitter so that most jittered draws stay collision-free
+            self._nominal = self._sample_layout(random.Random(f"{self.task.layout_id or self.task.name}/nominal"),
+                                               spacing=j)
+        return self._sample_layout(rng, self._nominal)
+
+    def _sample_layout(self, rng, nominal: dict | None = None, spacing: float = 0.0) -> dict:
+        """Random non-overlapping object poses (x, y, z, yaw) satisfying the task's placement relations: anywhere in
+        each object's region, or within ±init_jitter of a nominal layout."""
+        t, cfg = self.task, self.cfg
         movable = sorted((o for o in t.scene if o.kind != "cabinet"), key=lambda o: -FOOTPRINT[o.kind])
         cab = any(o.kind == "cabinet" for o in t.scene)
         fp = {o.key: FOOTPRINT[o.kind] for o in movable}
@@ -705,7 +725,13 @@ class Env:
         def free(k, x, y, L, skip=()):
             if cab and CAB_KEEPOUT[0] - fp[k] < x < CAB_KEEPOUT[1] and CAB_KEEPOUT[2] - fp[k] < y < CAB_KEEPOUT[3]:
                 return False
-            return all(math.hypot(x - v[0], y - v[1]) > fp[k] + fp[j] + 0.03 for j, v in L.items() if j not in skip)
+            return all(math.hypot(x - v[0], y - v[1]) > fp[k] + fp[j] + 0.03 + spacing
+                       for j, v in L.items() if j not in skip)
+
+        def yaw_of(key):
+            if nominal is None:
+                return rng.uniform(-math.pi / 4, math.pi / 4)
+            return nominal[key][3] + rng.uniform(-cfg.init_yaw_jitter, cfg.init_yaw_jitter)
 
         for _ in range(1000):
             L = {}
@@ -713,18 +739,20 @@ class Env:
                 if o.key in t.fixed:
                     continue
                 x0, x1, y0, y1 = t.region.get(o.key, WORKSPACE)
+                if nominal is not None:
+                    nx, ny, j = nominal[o.key][0], nominal[o.key][1], cfg.init_jitter
+                    x0, x1, y0, y1 = max(x0, nx - j), min(x1, nx + j), max(y0, ny - j), min(y1, ny + j)
                 for _ in range(50):
                     x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
                     if free(o.key, x, y, L):
-                        yaw = rng.uniform(-math.pi / 4, math.pi / 4) if o.kind == "cube" else 0.0
-                        L[o.key] = (x, y, HALF[o.kind], yaw)
+                        L[o.key] = (x, y, HALF[o.kind], yaw_of(o.key) if o.kind == "cube" else 0.0)
                         break
                 else:
                     break
             else:
                 ok = True
                 for k, rel in t.fixed.items():
-                    kind, yaw = self._objs[k].kind, rng.uniform(-math.pi / 4, math.pi / 4)
+                    kind, yaw = self._objs[k].kind, yaw_of(k)
                     if rel[0] == "between":
                         (bx, by, *_), (cx, cy, *_) = L[rel[1]], L[rel[2]]
                         x, y = (bx + cx) / 2, (by + cy) / 2
@@ -738,6 +766,8 @@ class Env:
                                 base + HALF[kind] + 0.001, yaw)
                 if ok and (t.accept is None or t.accept(L)):
                     return L
+        if nominal is not None:   # the nominal layout itself satisfies every relation
+            return nominal
         raise RuntimeError(f"could not sample a layout for {t.name}")
 
     def step(self, action) -> tuple:

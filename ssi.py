@@ -241,17 +241,17 @@ class TrainConfig:
     robot: str = "panda"
     tasks: int | None = None        # first N tasks of the suite (None: all ten)
     demos: int = 10                 # demonstrations per task for the planner (the paper's 10-demo setting)
-    perception_demos: int = 20      # labelled videos per task for depth / layout / motion (action-free; ATM uses
-                                    # 45 of 50: 20 keeps the default run inside 45 minutes on 2 cores)
-    held_out: int = 5               # of those, per task, kept out of perception training for its figures
+    perception_demos: int = 12      # labelled videos per task for depth / layout / motion (action-free; ATM uses
+                                    # 45 of 50: 12 leaves the planner most of the default run's 45 minutes)
+    held_out: int = 2               # of those, per task, kept out of perception training for its figures
     variant: str = "ssi"
     preset: str = "cpu"
     seed: int = 0
-    steps: int = 1500               # planner optimisation steps (~15 min at batch 64 on 2 cores)
+    steps: int = 3000               # planner optimisation steps (~20 min at batch 64 on 2 cores)
     batch: int = 64
-    depth_steps: int = 800
-    layout_steps: int = 400         # 8 phrases a frame: ~0.6 s a step here, the dearest perception stage
-    motion_steps: int = 1200
+    depth_steps: int = 500
+    layout_steps: int = 250         # 8 phrases a frame: ~1 s a step here, the dearest perception stage
+    motion_steps: int = 700
     perception_batch: int = 32
     frame_stride: int = 4           # perception trains on every 4th frame: neighbours are near-duplicates
     motion_stride: int = 2          # track windows start every 2nd frame
@@ -802,7 +802,7 @@ def perception_dir(tc: TrainConfig, n_tasks: int) -> str:
 
 
 def held_out(tc: TrainConfig) -> int:
-    return max(1, tc.perception_demos // 10) if tc.perception_demos > 1 else 0
+    return max(0, min(tc.held_out, tc.perception_demos - 1))
 
 
 def run_perception_stage(stage: str, tc: TrainConfig, cfgs: dict, data: str, tasks: list[int], device) -> None:

@@ -2,6 +2,7 @@
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported anywhere
+import dataclasses
 import hashlib
 import io
 import json
@@ -66,9 +67,32 @@ def test_sim_suites_shape():
         assert len(tasks) == 10 and len({t.name for t in tasks}) == 10
         for t in tasks:
             assert t.instruction and t.objects and all(isinstance(o, str) for o in t.objects)
-    # spatial tasks differ only by the relation in the instruction
-    assert len({t.instruction for t in sim.SUITES["spatial"]}) == 10
+    assert len({t.instruction for t in sim.SUITES["spatial"]}) == 10        # ten relations
     assert {"panda", "arx5"} <= set(sim.ROBOTS) and len(sim.ROBOTS) >= 7
+
+
+def test_sim_initial_states_jitter_around_the_task_layout():
+    # LIBERO's init regions: every seed puts each object within ±init_jitter of its task's nominal layout
+    env = sim.make_env("spatial", 0, "panda", render=False)
+    env.reset(seed=0)
+    keys = sorted(env._nominal)
+    nominal = torch.tensor([env._nominal[k][:2] for k in keys])
+    dev = []
+    for s in range(8):
+        env.reset(seed=s)
+        dev.append((torch.stack([env._pos(k)[:2] for k in keys]).float() - nominal).abs())
+    dev, j = torch.stack(dev), sim.CFG.init_jitter
+    assert dev.max() < j + 0.01 and dev.mean() > j / 5                     # (+ settling, 'on' objects ±5 mm)
+    goal = [sim.make_env("goal", i, "panda", render=False) for i in (0, 7)]
+    for e in goal:
+        e.reset(seed=3)
+    assert goal[0]._nominal == goal[1]._nominal                             # LIBERO-goal: one scene, ten goals
+    wide = sim.make_env("spatial", 0, "panda", render=False, cfg=dataclasses.replace(sim.CFG, init_jitter=None))
+    xy = []
+    for s in range(8):
+        wide.reset(seed=s)
+        xy.append(wide._pos("plate")[:2])
+    assert torch.stack(xy).std(0).max() > 0.04                              # anywhere on the table
 
 
 @pytest.mark.parametrize("suite", list(sim.SUITES))
