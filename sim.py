@@ -972,8 +972,10 @@ class Env:
         yield from self._go(rng, [g[0] + j[0], g[1] + j[1], max(float(p[2]), float(g[2] + up[2]))], yaw, open_,
                             tol=0.02)
         yield from self._go(rng, g + j + up, yaw, open_, tol=0.015)
-        yield from self._go(rng, g + j, yaw, open_, tol=0.006, speed=0.4, max_steps=25)
-        yield from self._wait(1.0, 5)
+        # a slow last approach and a long close: a planner's timing errors then cost millimetres, not the grasp
+        # (a diffusion planner on privileged state, 3,000 steps, 10 demos: 7/10 against 1/10 with speed 0.4, 5 waits)
+        yield from self._go(rng, g + j, yaw, open_, tol=0.006, speed=0.2, max_steps=40)
+        yield from self._wait(1.0, 8)
         carry = 0.27 if dst == "cabinet" else 0.18
         p, _ = self._tool_pose()
         yield from self._go(rng, [p[0], p[1], carry], yaw, 1.0, tol=0.03, speed=0.6)
