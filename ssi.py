@@ -1050,26 +1050,41 @@ def cmd_eval(a) -> int:
 # Results: one JSON per (suite, variant, seed, commit) under results/; tables are built from these files only, so
 # the protocol can be completed over several sittings and every cell says how many seeds it holds.
 
+def result_path(suite: str, variant: str, seed: int, demos: int, steps: int, commit: str,
+                folder: str = "results") -> str:
+    """One file per cell, training seed, budget and commit."""
+    return os.path.join(folder, f"{suite}-{variant}-{seed}-d{demos}-s{steps}-{commit}.json")
+
+
 def write_result(result: dict, folder: str = "results") -> str:
-    path = os.path.join(folder, f"{result['suite']}-{result['variant']}-{result['seed']}-{result['commit']}.json")
+    tc = TrainConfig()
+    path = result_path(result["suite"], result["variant"], result["seed"], result.get("demos", tc.demos),
+                       result.get("steps", tc.steps), result["commit"], folder)
     atomic_write_text(json.dumps(result, indent=1) + "\n", path)
     return path
 
 
 def results_table(folder: str = "results") -> str:
-    rows: dict[tuple[str, str], list[float]] = {}
-    for f in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
-        if f.endswith(".json"):
-            with open(os.path.join(folder, f)) as fh:
-                r = json.load(fh)
-            rows.setdefault((r["variant"], r["suite"]), []).append(100 * r["mean"])
+    """Mean ± sd over training seeds per (variant, setting) row and suite. A setting other than the defaults
+    (demos, planner steps, preset, robot) gets its own row, so cells never mix budgets; a seed evaluated twice
+    counts once (its newest file)."""
+    tc = TrainConfig()
+    by_seed: dict[tuple[str, str], dict[int, float]] = {}
+    files = [f for f in os.listdir(folder) if f.endswith(".json")] if os.path.isdir(folder) else []
+    for f in sorted(files, key=lambda f: (os.path.getmtime(os.path.join(folder, f)), f)):
+        with open(os.path.join(folder, f)) as fh:
+            r = json.load(fh)
+        setting = [f"{r[k]} {k}" for k in ("demos", "steps", "preset", "robot")
+                   if r.get(k, getattr(tc, k)) != getattr(tc, k)]
+        row = r["variant"] + (f" ({', '.join(setting)})" if setting else "")
+        by_seed.setdefault((row, r["suite"]), {})[r.get("seed", 0)] = 100 * r["mean"]
+    rows = {k: list(v.values()) for k, v in by_seed.items()}
     suites = [s for s in sim.SUITES if any(k[1] == s for k in rows)]
     if not suites:
         return f"no results in {folder}/ yet: run python ssi.py protocol"
     lines = ["| variant | " + " | ".join(suites) + " |", "|---|" + "---|" * len(suites)]
-    for v in VARIANTS:
-        if not any(k[0] == v for k in rows):
-            continue
+    order = {v: i for i, v in enumerate(VARIANTS)}
+    for v in sorted({k[0] for k in rows}, key=lambda r: (order.get(r.split(" ")[0], len(order)), r)):
         cells = []
         for s in suites:
             xs = rows.get((v, s))
@@ -1098,7 +1113,7 @@ def cmd_protocol(a) -> int:
     commit = git_commit()
     for variant in a.variants:
         for seed in a.seeds:
-            if os.path.exists(os.path.join("results", f"{a.suite}-{variant}-{seed}-{commit}.json")):
+            if os.path.exists(result_path(a.suite, variant, seed, a.demos, a.steps or TrainConfig().steps, commit)):
                 print(f"{a.suite} {variant} seed {seed}: measured already")
                 continue
             run = os.path.join("runs", f"{a.suite}-{variant}-{seed}")

@@ -1577,6 +1577,10 @@ def test_ssi_results_table_marks_missing_cells(tmp_path):
         ssi.write_result({"suite": "goal", "variant": variant, "seed": seed, "commit": "abc", "mean": mean},
                          str(tmp_path))
     ssi.write_result({"suite": "spatial", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.7}, str(tmp_path))
+    ssi.write_result({"suite": "goal", "variant": "ssi", "seed": 0, "commit": "def", "mean": 0.9}, str(tmp_path))
+    ssi.write_result({"suite": "goal", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.1, "steps": 100},
+                     str(tmp_path))
     table = ssi.results_table(str(tmp_path))
-    assert "| ssi | 70.0 (n=1) | 85.0 ± 7.1 (n=2) |" in table
+    assert "| ssi | 70.0 (n=1) | 85.0 ± 7.1 (n=2) |" in table               # seed 0 re-evaluated: counted once
+    assert "| ssi (100 steps) | — | 10.0 (n=1) |" in table                 # another budget: its own row
     assert "| dp | — | 50.0 (n=1) |" in table
