@@ -1047,35 +1047,41 @@ def cmd_eval(a) -> int:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Results: one JSON per (suite, variant, seed, commit) under results/; tables are built from these files only, so
-# the protocol can be completed over several sittings and every cell says how many seeds it holds.
+# Results: one JSON per (suite, variant, training seed, setting, commit) under results/; tables are built from these
+# files only, so the protocol can be completed over several sittings and every cell says how many seeds it holds.
+# The setting (demos, planner steps, preset, robot) keys both the file name and the table row: budgets never mix.
 
-def result_path(suite: str, variant: str, seed: int, demos: int, steps: int, commit: str,
-                folder: str = "results") -> str:
-    """One file per cell, training seed, budget and commit."""
-    return os.path.join(folder, f"{suite}-{variant}-{seed}-d{demos}-s{steps}-{commit}.json")
+RESULT_SETTING = ("demos", "steps", "preset", "robot")
+
+
+def result_setting(result: dict) -> dict:
+    """The result's setting, TrainConfig's defaults for the fields it lacks."""
+    tc = TrainConfig()
+    return {k: result.get(k, getattr(tc, k)) for k in RESULT_SETTING}
+
+
+def result_path(result: dict, folder: str = "results") -> str:
+    st = result_setting(result)
+    return os.path.join(folder, f"{result['suite']}-{result['variant']}-{result['seed']}-d{st['demos']}-s{st['steps']}-"
+                                f"{st['preset']}-{st['robot']}-{result['commit']}.json")
 
 
 def write_result(result: dict, folder: str = "results") -> str:
-    tc = TrainConfig()
-    path = result_path(result["suite"], result["variant"], result["seed"], result.get("demos", tc.demos),
-                       result.get("steps", tc.steps), result["commit"], folder)
+    path = result_path(result, folder)
     atomic_write_text(json.dumps(result, indent=1) + "\n", path)
     return path
 
 
 def results_table(folder: str = "results") -> str:
-    """Mean ± sd over training seeds per (variant, setting) row and suite. A setting other than the defaults
-    (demos, planner steps, preset, robot) gets its own row, so cells never mix budgets; a seed evaluated twice
-    counts once (its newest file)."""
-    tc = TrainConfig()
+    """Mean ± sd over training seeds per (variant, setting) row and suite. A setting other than the defaults gets
+    its own row; a seed evaluated twice counts once (its newest file)."""
+    default = result_setting({})
     by_seed: dict[tuple[str, str], dict[int, float]] = {}
     files = [f for f in os.listdir(folder) if f.endswith(".json")] if os.path.isdir(folder) else []
     for f in sorted(files, key=lambda f: (os.path.getmtime(os.path.join(folder, f)), f)):
         with open(os.path.join(folder, f)) as fh:
             r = json.load(fh)
-        setting = [f"{r[k]} {k}" for k in ("demos", "steps", "preset", "robot")
-                   if r.get(k, getattr(tc, k)) != getattr(tc, k)]
+        setting = [f"{v} {k}" for k, v in result_setting(r).items() if v != default[k]]
         row = r["variant"] + (f" ({', '.join(setting)})" if setting else "")
         by_seed.setdefault((row, r["suite"]), {})[r.get("seed", 0)] = 100 * r["mean"]
     rows = {k: list(v.values()) for k, v in by_seed.items()}
@@ -1113,7 +1119,9 @@ def cmd_protocol(a) -> int:
     commit = git_commit()
     for variant in a.variants:
         for seed in a.seeds:
-            if os.path.exists(result_path(a.suite, variant, seed, a.demos, a.steps or TrainConfig().steps, commit)):
+            cell = {"suite": a.suite, "variant": variant, "seed": seed, "demos": a.demos,
+                    "steps": a.steps or TrainConfig().steps, "preset": a.preset, "robot": a.robot, "commit": commit}
+            if os.path.exists(result_path(cell)):
                 print(f"{a.suite} {variant} seed {seed}: measured already")
                 continue
             run = os.path.join("runs", f"{a.suite}-{variant}-{seed}")
