@@ -3,8 +3,9 @@
 Two halves:
 1. Multi-modal fusion. Per view and observation step, one small CNN per image modality (RGB, depth features,
    layout map) maps its input to an n×n grid of `width`-d features; the modalities of a view are concatenated on
-   channels and one shared MLP turns each cell into a spatial token. Every track (H'×2) becomes a trajectory token.
-   A [CLS] token, positional and modality-type encodings, a pre-norm Transformer on F.scaled_dot_product_attention;
+   channels and one shared MLP turns each cell into a spatial token. Every track (H'×2) becomes a trajectory token,
+   the instruction one more token. A [CLS] token, positional and modality-type encodings, a pre-norm Transformer on
+   F.scaled_dot_product_attention;
    the CLS outputs of the To observation steps, each concatenated with the normalised proprio, form the structured
    scene vector s_t of size To·(width + d_p).
 2. Action diffusion. Diffusion Policy's ConditionalUnet1D (Conv1d–GroupNorm(8)–Mish, FiLM from [step embedding ‖ s_t])
@@ -24,10 +25,12 @@ Public API
 obs is a dict of float32 tensors; only the enabled modalities are needed:
     "rgb" (B, To, V, 3, H, W) in [0, 1]   "depth" (B, To, V, C, h, w)   "layout" (B, To, V, 1, h, w) in [0, 1]
     "tracks" (B, To, V, N, H', 2) (x, y) in [0, 1]   "proprio" (B, To, d_p)
+    "text" (B, To, text_dim): one vector for the instruction (ATM's policy takes BERT's pooled output; ssi.py passes
+    the masked mean of its frozen text tokens), repeated per step
 Image inputs of any resolution are resized to the config's size (a no-op when the caller caches at that size).
 
 Example
-    cfg = PlannerConfig.cpu(proprio_dim=17, depth_channels=32)
+    cfg = PlannerConfig.cpu(proprio_dim=17, depth_channels=32, text_dim=64)
     model = DAP(cfg); model.set_normalizer(all_actions, all_proprio)
     ema = EMA(model); opt, sched = make_optimizer(model, total_steps=5000)
     for obs, actions in batches: train_step(model, ema, opt, sched, obs, actions)
@@ -57,6 +60,7 @@ class PlannerConfig:
     n_action_steps: int = 8              # executed per chunk: pred[To-1 : To-1+n_action_steps]
     action_dim: int = 7
     proprio_dim: int = 9                 # 0 = no proprio; the lead sets the simulator's size
+    text_dim: int = 64                   # instruction vector; 0 = no instruction token (single-task use)
     use_rgb: bool = True
     use_depth: bool = True
     use_layout: bool = True
@@ -291,10 +295,11 @@ class ConditionalUnet1D(nn.Module):
 
 # ------------------------------------------------------------------------------------------------------ the fusion
 def _cnn(cin: int, in_size: int, grid: int, base: int, width: int) -> nn.Sequential:
-    """log2(in_size/grid) stride-2 3×3 convs, channels base, 2·base, ... capped at width, the last one width;
-    GELU between them, none after the last (the token MLP's LayerNorm normalises it)."""
+    """log2(in_size/grid) stride-2 3×3 convs over the input plus two coordinate channels, channels base, 2·base, ...
+    capped at width, the last one width; GELU between them, none after the last (the token MLP's LayerNorm
+    normalises it)."""
     n = max(1, int(math.log2(in_size // grid)))
-    chans = [cin] + [min(width, base * 2 ** i) for i in range(n - 1)] + [width]
+    chans = [cin + 2] + [min(width, base * 2 ** i) for i in range(n - 1)] + [width]
     stride = 2 if in_size > grid else 1
     layers = []
     for a, b in zip(chans[:-1], chans[1:]):
@@ -317,6 +322,14 @@ class _Block(nn.Module):
         q, k, v = self.qkv(self.ln1(x)).view(B, L, 3, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)
         x = x + self.proj(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(B, L, D))
         return x + self.mlp(self.ln2(x))
+
+
+def _with_coords(x: torch.Tensor) -> torch.Tensor:
+    """(N, C, S, S) -> (N, C+2, S, S) with x and y in [-1, 1] (CoordConv, Liu et al. 2018). A 4×4 grid cell spans
+    32 px of a 128² frame; a convolution alone cannot say where in its cell an object lies, and a grasp needs ~1 cm."""
+    N, _, S, _ = x.shape
+    r = torch.linspace(-1, 1, S, device=x.device, dtype=x.dtype)
+    return torch.cat([x, r.view(1, 1, 1, S).expand(N, 1, S, S), r.view(1, 1, S, 1).expand(N, 1, S, S)], dim=1)
 
 
 def _resize(x: torch.Tensor, size: int) -> torch.Tensor:
@@ -345,8 +358,11 @@ class DAP(nn.Module):
         if cfg.use_tracks:
             self.track_mlp = nn.Sequential(nn.Linear(2 * cfg.track_horizon, w), nn.GELU(), nn.Linear(w, w))
             self.track_view = nn.Parameter(torch.randn(V, w) * 0.02)            # the start point carries position
+        if cfg.text_dim:
+            # a multi-task planner must know its task: scenes are shared (the goal suite has one scene for ten goals)
+            self.text_proj = nn.Sequential(nn.LayerNorm(cfg.text_dim), nn.Linear(cfg.text_dim, w))
         self.cls = nn.Parameter(torch.randn(w) * 0.02)
-        self.type_emb = nn.Parameter(torch.randn(3, w) * 0.02)                  # cls, spatial, track
+        self.type_emb = nn.Parameter(torch.randn(4, w) * 0.02)                  # cls, spatial, track, instruction
         self.blocks = nn.ModuleList([_Block(w, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.layers)])
         self.ln_f = nn.LayerNorm(w)
         self.unet = ConditionalUnet1D(cfg.action_dim, self.s_dim, cfg.down_dims, cfg.kernel_size, cfg.step_embed_dim)
@@ -401,6 +417,8 @@ class DAP(nn.Module):
             out["layout"] = (c.views, 1, "h", "w")
         if c.use_tracks:
             out["tracks"] = (c.views, c.n_points, c.track_horizon, 2)
+        if c.text_dim:
+            out["text"] = (c.text_dim,)
         if c.proprio_dim:
             out["proprio"] = (c.proprio_dim,)
         return out
@@ -434,7 +452,7 @@ class DAP(nn.Module):
                                ("layout", self.layout_cnn, c.layout_size)]:
             if cnn is not None:
                 x = _resize(obs[key].flatten(0, 2).float(), size)
-                feats.append(cnn(x * 2 - 1 if key == "rgb" else x))   # images to [-1, 1] (Diffusion Policy)
+                feats.append(cnn(_with_coords(x * 2 - 1 if key == "rgb" else x)))   # RGB to [-1, 1] (Diffusion Policy)
         tokens = []
         if feats:
             f = torch.cat(feats, dim=1).flatten(2).transpose(1, 2)               # (B·To·V, g², n·w)
@@ -443,6 +461,8 @@ class DAP(nn.Module):
         if c.use_tracks:
             tr = self.track_mlp(obs["tracks"].float().flatten(-2) * 2 - 1)       # (B, To, V, N, w)
             tokens.append((tr + self.track_view[:, None] + self.type_emb[2]).reshape(B * To, -1, w))
+        if c.text_dim:
+            tokens.append((self.text_proj(obs["text"].float()) + self.type_emb[3]).reshape(B * To, 1, w))
         x = torch.cat([(self.cls + self.type_emb[0]).expand(B * To, 1, w), *tokens], dim=1)
         for blk in self.blocks:
             x = blk(x)
@@ -610,6 +630,8 @@ def synthetic_obs(cfg: PlannerConfig, batch: int, generator: torch.Generator | N
         obs["layout"] = r(B, To, V, 1, cfg.layout_size, cfg.layout_size)
     if cfg.use_tracks:
         obs["tracks"] = r(B, To, V, cfg.n_points, cfg.track_horizon, 2)
+    if cfg.text_dim:
+        obs["text"] = r(B, To, cfg.text_dim)
     if cfg.proprio_dim:
         obs["proprio"] = r(B, To, cfg.proprio_dim)
     return obs

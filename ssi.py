@@ -105,6 +105,13 @@ def text_features(texts: list[str], dim: int = TEXT_DIM, max_words: int = MAX_WO
     return tokens, mask
 
 
+@functools.lru_cache(maxsize=256)
+def instruction_vector(text: str, backend: str = "hash") -> torch.Tensor:
+    """The planner's view of an instruction: the masked mean of its frozen tokens, (TEXT_DIM,)."""
+    tok, msk = text_features([text], backend=backend)
+    return (tok[0] * msk[0, :, None]).sum(0) / msk[0].sum()
+
+
 def _bert_features(texts: list[str], path: str, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
     from transformers import AutoModel, AutoTokenizer  # optional: only for users who have a local BERT
     tok, bert = AutoTokenizer.from_pretrained(path), AutoModel.from_pretrained(path).eval()
@@ -269,7 +276,8 @@ def module_configs(tc: TrainConfig) -> dict:
     lcfg = layout.LayoutConfig.paper() if paper else layout.LayoutConfig.cpu()
     mcfg = motion.MotionConfig.paper() if paper else motion.MotionConfig.cpu()
     make = planner.PlannerConfig.paper if paper else planner.PlannerConfig.cpu
-    pcfg = make(proprio_dim=sim.PROPRIO_DIM, depth_channels=dcfg.feat_dim, **VARIANT_INPUTS[tc.variant])
+    pcfg = make(proprio_dim=sim.PROPRIO_DIM, depth_channels=dcfg.feat_dim, text_dim=TEXT_DIM,
+                **VARIANT_INPUTS[tc.variant])
     return {"depth": dcfg, "layout": lcfg, "motion": mcfg, "planner": pcfg}
 
 
@@ -613,12 +621,12 @@ def motion_figures(model, test: dict, tc: TrainConfig, device) -> dict:
 
 @torch.no_grad()
 def build_ssi_cache(composer: PerceptionComposer | None, files: list[tuple[str, int]], suite: str, pcfg, device,
-                    seed: int) -> dict:
+                    seed: int, text_backend: str = "hash") -> dict:
     """composer None: a planner that reads no SSI signal (the dp variant) gets RGB, proprio and actions only."""
     from tqdm import tqdm
     import torch.nn.functional as F
     g = torch.Generator().manual_seed(seed + 4)
-    keys = ("rgb", "proprio", "actions") + (("depth", "boxes", "scores", "tracks") if composer else ())
+    keys = ("rgb", "proprio", "actions", "text") + (("depth", "boxes", "scores", "tracks") if composer else ())
     parts = {k: [] for k in keys}
     lengths = []
     for path, task in tqdm(files, desc="SSI cache", unit="ep"):
@@ -639,6 +647,7 @@ def build_ssi_cache(composer: PerceptionComposer | None, files: list[tuple[str, 
             parts["tracks"].append(out["tracks"].half().cpu())
         parts["proprio"].append(ep["proprio"])
         parts["actions"].append(ep["actions"])
+        parts["text"].append(instruction_vector(ep["instruction"], text_backend)[None])   # one per episode
         lengths.append(len(rgb))
     if composer is not None:                                                # tasks name different numbers of objects
         k = max(b.shape[2] for b in parts["boxes"])
@@ -662,7 +671,7 @@ def shift_images(x: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
 
 
-def planner_obs(rgb, dep, boxes, scores, tracks, proprio, pcfg, image_size: int) -> dict:
+def planner_obs(rgb, dep, boxes, scores, tracks, proprio, text, pcfg, image_size: int) -> dict:
     """Cached SSI pieces (…, V, …) with any leading dims → the planner's obs dict; the layout map is painted from
     the boxes at 4× the planner's layout resolution and area-pooled (a box's coverage, not its pixel centres)."""
     import torch.nn.functional as F
@@ -677,6 +686,8 @@ def planner_obs(rgb, dep, boxes, scores, tracks, proprio, pcfg, image_size: int)
         obs["layout"] = F.avg_pool2d(lm.flatten(0, -4), 4).view(*lm.shape[:-2], pcfg.layout_size, pcfg.layout_size)
     if pcfg.use_tracks:
         obs["tracks"] = tracks.float()
+    if pcfg.text_dim:
+        obs["text"] = text.float()
     obs["proprio"] = proprio.float()
     return obs
 
@@ -713,7 +724,8 @@ def planner_batch(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig, g: torc
             tracks = tracks + shift[:, :, :, None, None]
         gain = 1 + (torch.rand(B, 1, V, 1, 1, 1, generator=g) * 2 - 1) * 0.2        # brightness jitter
         rgb = (rgb * gain).clamp(0, 1)
-    obs = planner_obs(rgb, dep, boxes, scores, tracks, cache["proprio"][o], pcfg, cache["image_size"])
+    text = cache["text"][ep][:, None].expand(-1, To, -1)
+    obs = planner_obs(rgb, dep, boxes, scores, tracks, cache["proprio"][o], text, pcfg, cache["image_size"])
     return {k: v.to(device) for k, v in obs.items()}, a.to(device)
 
 
@@ -791,6 +803,7 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
 # task set (it never sees actions, so every planner variant and seed shares it) under runs/_perception/, and
 # copied into each run folder.
 
+CACHE_VERSION = 2   # 2: the instruction vector per episode; a cache of another version is rebuilt, not misread
 PERCEPTION_FIELDS = ("suite", "robot", "preset", "perception_demos", "depth_steps", "layout_steps", "motion_steps",
                      "perception_batch", "frame_stride", "motion_stride", "motion_size", "text_backend")
 
@@ -884,12 +897,13 @@ def cmd_train(a) -> int:
     if "planner" in stages:
         pcfg = cfgs["planner"]
         ssi_on = reads_ssi(pcfg)
-        cache_path = os.path.join(perception_dir(tc, len(tasks)), f"ssi-{sampling_of(tc.variant) if ssi_on else 'rgb'}"
-                                                                  f"-d{tc.demos}-s{tc.seed}-{pcfg.image_size}.pt")
+        cache_path = os.path.join(perception_dir(tc, len(tasks)),
+                                  f"ssi{CACHE_VERSION}-{sampling_of(tc.variant) if ssi_on else 'rgb'}"
+                                  f"-d{tc.demos}-s{tc.seed}-{pcfg.image_size}.pt")
         if rank == 0 and not os.path.exists(cache_path):
             composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if ssi_on else None
             atomic_save(build_ssi_cache(composer, demo_files(data, tc.suite, tasks, tc.demos), tc.suite, pcfg,
-                                        device, tc.seed), cache_path)
+                                        device, tc.seed, tc.text_backend), cache_path)
         barrier()
         cache = load_file(cache_path, "SSI cache")
         log = RunLog(os.path.join(run, "log.jsonl"))
@@ -915,16 +929,18 @@ def sampling_of(variant: str) -> str:
 # `eval`: closed-loop rollouts on initial states no demonstration started from. Perception runs lazily: only for
 # the To frames each plan uses (every n_action_steps), not for every control step.
 
-def perceive(composer: PerceptionComposer | None, obs: dict, phrases: list[str], pcfg, g, device) -> tuple[dict, dict]:
+def perceive(composer: PerceptionComposer | None, obs: dict, phrases: list[str], pcfg, g, device,
+             text_backend: str = "hash") -> tuple[dict, dict]:
     """One env observation → (the planner's obs step without (B, To) dims, the raw SSI for drawing)."""
     import torch.nn.functional as F
     x = _float_frames(obs["rgb"][None], device)                             # (1, V, 3, H, W)
     rgb = F.interpolate(x[0], size=(pcfg.image_size,) * 2, mode="bilinear", antialias=True)
+    text = instruction_vector(obs["instruction"], text_backend).to(device)
     if not reads_ssi(pcfg):                                                # dp reads RGB + proprio only
-        return planner_obs(rgb, None, None, None, None, obs["proprio"].to(device), pcfg, x.shape[-1]), {}
+        return planner_obs(rgb, None, None, None, None, obs["proprio"].to(device), text, pcfg, x.shape[-1]), {}
     ssi = composer(x, [obs["instruction"]], [phrases], generator=g)
     step = planner_obs(rgb, ssi["depth"][0], ssi["boxes"][0], ssi["scores"][0], ssi["tracks"][0],
-                       obs["proprio"].to(device), pcfg, x.shape[-1])
+                       obs["proprio"].to(device), text, pcfg, x.shape[-1])
     return step, {k: v[0].cpu() for k, v in ssi.items()}
 
 
@@ -974,12 +990,12 @@ def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig
     pcfg, frames, steps = model.cfg, [], 0
     while True:
         if video:
-            step, ssi = perceive(composer, obs, phrases, pcfg, g, device)
+            step, ssi = perceive(composer, obs, phrases, pcfg, g, device, tc.text_backend)
             frames.append(torch.cat([draw_ssi(obs["rgb"][v], {k: x[v] for k, x in ssi.items()})
                                      for v in range(obs["rgb"].shape[0])], 1))
             action = policy.act(step)
         else:
-            action = policy.act(lambda o=obs: perceive(composer, o, phrases, pcfg, g, device)[0])
+            action = policy.act(lambda o=obs: perceive(composer, o, phrases, pcfg, g, device, tc.text_backend)[0])
         obs, _, terminated, truncated, info = env.step(action.cpu())
         steps += 1
         if terminated or truncated:

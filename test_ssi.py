@@ -1117,7 +1117,7 @@ def _planner_small(**kw) -> planner.PlannerConfig:
     """A cheap shape with every modality on, for the shape and error tests."""
     base = dict(image_size=32, depth_size=8, layout_size=8, depth_channels=8, grid=4, n_points=4, track_horizon=16,
                 width=32, heads=4, layers=1, mlp_ratio=2, feat_dim=16, rgb_base=8, down_dims=(16, 32),
-                step_embed_dim=16, proprio_dim=5)
+                step_embed_dim=16, proprio_dim=5, text_dim=8)
     return planner.PlannerConfig.cpu(**{**base, **kw})
 
 
@@ -1127,6 +1127,8 @@ def _planner_obs(cfg, B, rgb_hw=40, dhw=6):
     obs = {"rgb": torch.rand(B, To, V, 3, rgb_hw, rgb_hw), "depth": torch.randn(B, To, V, cfg.depth_channels, dhw, dhw),
            "layout": torch.rand(B, To, V, 1, 16, 16), "tracks": torch.rand(B, To, V, cfg.n_points, cfg.track_horizon, 2),
            "proprio": torch.randn(B, To, cfg.proprio_dim)}
+    if cfg.text_dim:
+        obs["text"] = torch.randn(B, To, cfg.text_dim)
     return obs
 
 
@@ -1164,7 +1166,8 @@ def test_planner_switched_off_modality_has_no_parameters():
     assert count(planner.DAP(_planner_small(**planner.VARIANTS["dp"])), "token_mlp") < count(full, "token_mlp")
     # and a switched-off modality is not even asked for
     dp = planner.DAP(_planner_small(**planner.VARIANTS["dp"]))
-    assert set(dp.expected_shapes()) == {"rgb", "proprio"}
+    assert set(dp.expected_shapes()) == {"rgb", "text", "proprio"}
+    assert count(planner.DAP(_planner_small(text_dim=0)), "text_proj") == 0 < count(full, "text_proj")
 
 
 def test_planner_presets():
@@ -1241,9 +1244,10 @@ def test_planner_ddim_deterministic_and_ddpm_stochastic():
 
 
 # -------------------------------------------------------------------------------------------------------- learning
-def _planner_toy_data(n, g, horizon=8, action_dim=2):
-    """The condition is the direction the tracked points move (right, left, down); its chunk is a fixed smooth
-    curve, and for condition 2 one of two mirrored curves at random (bimodal). Actions in real units (~0.05)."""
+def _planner_toy_data(n, g, horizon=8, action_dim=2, via="tracks"):
+    """The condition is the direction the tracked points move (right, left, down) — or, via="text", one of three
+    fixed instruction vectors while the points stand still; its chunk is a fixed smooth curve, and for condition 2
+    one of two mirrored curves at random (bimodal). Actions in real units (~0.05)."""
     k = torch.linspace(0, 1, horizon)[:, None]
     d = torch.arange(action_dim)[None].float()
     curve = lambda phase, amp: amp * torch.sin(2 * math.pi * (k * 0.7 + d * 0.13 + phase))  # noqa: E731
@@ -1252,32 +1256,36 @@ def _planner_toy_data(n, g, horizon=8, action_dim=2):
     which = torch.where(cond == 2, 2 + torch.randint(0, 2, (n,), generator=g), cond)
     actions = modes[which] + 0.002 * torch.randn(n, horizon, action_dim, generator=g)
     start = torch.rand(n, 1, 1, 4, 1, 2, generator=g) * 0.5 + 0.25
-    step = torch.tensor([[0.2, 0.0], [-0.2, 0.0], [0.0, 0.2]])[cond].view(n, 1, 1, 1, 1, 2)
+    step = torch.tensor([[0.2, 0.0], [-0.2, 0.0], [0.0, 0.2]])[cond].view(n, 1, 1, 1, 1, 2) * (via == "tracks")
     tracks = (start + step * torch.linspace(0, 1, 16).view(1, 1, 1, 1, 16, 1)).expand(n, 2, 1, 4, 16, 2)
-    return {"tracks": tracks.contiguous()}, actions, cond, modes
+    obs = {"tracks": tracks.contiguous()}
+    if via == "text":
+        obs["text"] = torch.randn(3, 16, generator=torch.Generator().manual_seed(3))[cond][:, None].expand(n, 2, 16)
+    return obs, actions, cond, modes
 
 
-def test_planner_learns_conditional_and_bimodal_chunks():
+@pytest.mark.parametrize("via", ["tracks", "text"])
+def test_planner_learns_conditional_and_bimodal_chunks(via):
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
     cfg = planner.PlannerConfig.cpu(views=1, use_rgb=False, use_depth=False, use_layout=False, use_tracks=True,
                                     n_points=4, horizon=8, n_action_steps=4, action_dim=2, proprio_dim=0, width=64,
                                     heads=4, layers=1, mlp_ratio=2, down_dims=(32, 64), step_embed_dim=32,
-                                    lr=3e-3, warmup=20)
+                                    lr=3e-3, warmup=20, text_dim=16 if via == "text" else 0)
     model = planner.DAP(cfg)
-    obs, actions, _, _ = _planner_toy_data(2048, g)
+    obs, actions, _, _ = _planner_toy_data(2048, g, via=via)
     model.set_normalizer(actions)
     steps = 250
     opt, sched = planner.make_optimizer(model, total_steps=steps)
     losses = []
     for _ in range(steps):
         idx = torch.randint(0, 2048, (128,), generator=g)
-        losses.append(planner.train_step(model, None, opt, sched, {"tracks": obs["tracks"][idx]}, actions[idx]))
+        losses.append(planner.train_step(model, None, opt, sched, {k: v[idx] for k, v in obs.items()}, actions[idx]))
     first, last = sum(losses[:10]) / 10, sum(losses[-30:]) / 30
     assert last < 0.3 * first, (first, last)
 
     n = 150
-    test_obs, _, cond, modes = _planner_toy_data(n, torch.Generator().manual_seed(7))
+    test_obs, _, cond, modes = _planner_toy_data(n, torch.Generator().manual_seed(7), via=via)
     pred = model.predict_action(test_obs, num_steps=16, method="ddim", generator=torch.Generator().manual_seed(1))
     norm = model.normalize_actions
     dist = ((norm(pred)[:, None] - norm(modes)[None]) ** 2).mean(dim=(-1, -2)).sqrt()   # (n, 4) RMS, in [-1, 1] units
@@ -1400,7 +1408,7 @@ class _PlannerSpy(planner.DAP):
 
 
 def test_planner_policy_history_and_queue():
-    cfg = _planner_small(**planner.VARIANTS["dp"], n_action_steps=8)
+    cfg = _planner_small(**planner.VARIANTS["dp"], n_action_steps=8, text_dim=0)
     spy = _PlannerSpy(cfg)
     pol = planner.Policy(spy, num_steps=4)
 
@@ -1424,7 +1432,7 @@ def test_planner_policy_history_and_queue():
 
 
 def test_planner_policy_resolves_lazy_steps_only_when_planning():
-    cfg = _planner_small(**planner.VARIANTS["dp"], n_action_steps=8)
+    cfg = _planner_small(**planner.VARIANTS["dp"], n_action_steps=8, text_dim=0)
     spy = _PlannerSpy(cfg)
     pol = planner.Policy(spy, num_steps=4)
     calls = []
