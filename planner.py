@@ -5,9 +5,9 @@ Two halves:
    layout map) maps its input to an n×n grid of `width`-d features; the modalities of a view are concatenated on
    channels and one shared MLP turns each cell into a spatial token. Every track (H'×2) becomes a trajectory token,
    the instruction one more token. A [CLS] token, positional and modality-type encodings, a pre-norm Transformer on
-   F.scaled_dot_product_attention;
-   the CLS outputs of the To observation steps, each concatenated with the normalised proprio, form the structured
-   scene vector s_t of size To·(width + d_p).
+   F.scaled_dot_product_attention; the CLS outputs of the To observation steps, each concatenated with the
+   instruction feature and the normalised proprio, form the structured scene vector s_t of size
+   To·(width + width·[text_dim > 0] + d_p).
 2. Action diffusion. Diffusion Policy's ConditionalUnet1D (Conv1d–GroupNorm(8)–Mish, FiLM from [step embedding ‖ s_t])
    predicts the noise of a normalised (H, 7) action chunk; `NoiseScheduler` reproduces diffusers' DDPMScheduler /
    DDIMScheduler numbers with Diffusion Policy's settings (squaredcos_cap_v2, clip_sample, epsilon, fixed_small;
@@ -25,8 +25,7 @@ Public API
 obs is a dict of float32 tensors; only the enabled modalities are needed:
     "rgb" (B, To, V, 3, H, W) in [0, 1]   "depth" (B, To, V, C, h, w)   "layout" (B, To, V, 1, h, w) in [0, 1]
     "tracks" (B, To, V, N, H', 2) (x, y) in [0, 1]   "proprio" (B, To, d_p)
-    "text" (B, To, text_dim): one vector for the instruction (ATM's policy takes BERT's pooled output; ssi.py passes
-    the masked mean of its frozen text tokens), repeated per step
+    "text" (B, To, L, text_dim): the instruction's frozen word tokens, all-zero rows = padding, repeated per step
 Image inputs of any resolution are resized to the config's size (a no-op when the caller caches at that size).
 
 Example
@@ -44,6 +43,8 @@ import dataclasses
 import math
 import statistics
 import time
+import warnings
+import weakref
 from typing import Callable
 
 import torch
@@ -60,7 +61,7 @@ class PlannerConfig:
     n_action_steps: int = 8              # executed per chunk: pred[To-1 : To-1+n_action_steps]
     action_dim: int = 7
     proprio_dim: int = 9                 # 0 = no proprio; the lead sets the simulator's size
-    text_dim: int = 64                   # instruction vector; 0 = no instruction token (single-task use)
+    text_dim: int = 64                   # size of a word token; 0 = no instruction input (single-task use)
     use_rgb: bool = True
     use_depth: bool = True
     use_layout: bool = True
@@ -359,8 +360,10 @@ class DAP(nn.Module):
             self.track_mlp = nn.Sequential(nn.Linear(2 * cfg.track_horizon, w), nn.GELU(), nn.Linear(w, w))
             self.track_view = nn.Parameter(torch.randn(V, w) * 0.02)            # the start point carries position
         if cfg.text_dim:
-            # a multi-task planner must know its task: scenes are shared (the goal suite has one scene for ten goals)
-            self.text_proj = nn.Sequential(nn.LayerNorm(cfg.text_dim), nn.Linear(cfg.text_dim, w))
+            # A multi-task planner must know its task (the goal suite has one scene for ten goals). Each word is
+            # embedded and max-pooled: ten spatial instructions share 13 of 14 words, and their mean vectors had
+            # cosine 0.97-0.99, a signal 3,000 steps did not learn to read.
+            self.text_mlp = nn.Sequential(nn.Linear(cfg.text_dim, w), nn.GELU(), nn.Linear(w, w))
         self.cls = nn.Parameter(torch.randn(w) * 0.02)
         self.type_emb = nn.Parameter(torch.randn(4, w) * 0.02)                  # cls, spatial, track, instruction
         self.blocks = nn.ModuleList([_Block(w, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.layers)])
@@ -375,7 +378,8 @@ class DAP(nn.Module):
 
     @property
     def s_dim(self) -> int:
-        return self.cfg.n_obs_steps * (self.cfg.width + self.cfg.proprio_dim)
+        c = self.cfg
+        return c.n_obs_steps * (c.width + (c.width if c.text_dim else 0) + c.proprio_dim)
 
     # ---- normaliser
     @torch.no_grad()
@@ -418,7 +422,7 @@ class DAP(nn.Module):
         if c.use_tracks:
             out["tracks"] = (c.views, c.n_points, c.track_horizon, 2)
         if c.text_dim:
-            out["text"] = (c.text_dim,)
+            out["text"] = ("L", c.text_dim)
         if c.proprio_dim:
             out["proprio"] = (c.proprio_dim,)
         return out
@@ -462,11 +466,19 @@ class DAP(nn.Module):
             tr = self.track_mlp(obs["tracks"].float().flatten(-2) * 2 - 1)       # (B, To, V, N, w)
             tokens.append((tr + self.track_view[:, None] + self.type_emb[2]).reshape(B * To, -1, w))
         if c.text_dim:
-            tokens.append((self.text_proj(obs["text"].float()) + self.type_emb[3]).reshape(B * To, 1, w))
+            words = obs["text"].float().flatten(0, 1)                             # (B·To, L, text_dim)
+            pad = words.abs().sum(-1, keepdim=True) == 0
+            instr = self.text_mlp(words).masked_fill(pad, float("-inf")).amax(1)  # (B·To, w)
+            instr = instr.masked_fill(pad.all(1), 0.0)                            # no words at all: a zero feature
+            tokens.append((instr + self.type_emb[3])[:, None])
         x = torch.cat([(self.cls + self.type_emb[0]).expand(B * To, 1, w), *tokens], dim=1)
         for blk in self.blocks:
             x = blk(x)
         s = self.ln_f(x[:, 0]).reshape(B, To, w)
+        if c.text_dim:
+            # also straight into the condition, as proprio: at an episode's first step the CLS output hardly varied
+            # across tasks (std 0.03 over the batch, 3,000 steps) — the U-Net's FiLM must see the task directly
+            s = torch.cat([s, instr.reshape(B, To, w)], dim=-1)
         if c.proprio_dim:
             s = torch.cat([s, obs["proprio"].float() * self.proprio_scale + self.proprio_offset], dim=-1)
         return s.reshape(B, -1)
@@ -498,7 +510,8 @@ class DAP(nn.Module):
         s = self.encode(obs)
         c = self.cfg
         x_T = torch.randn((s.shape[0], c.horizon, c.action_dim), generator=generator, device=s.device)
-        x0 = self.scheduler.sample(lambda x, t: self.unet(x, t, s), x_T, num_steps, method, generator)
+        unet = _traced(self.unet, x_T, s)
+        x0 = self.scheduler.sample(lambda x, t: unet(x, t, s), x_T, num_steps, method, generator)
         return self.unnormalize_actions(x0)
 
     # ---- saving: the config travels in the state_dict, so a foreign file is refused by name, not by a size error
@@ -517,6 +530,24 @@ class DAP(nn.Module):
         if diff:
             raise ValueError("planner state_dict is from another config: " + "; ".join(diff))
         return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
+
+_TRACES = weakref.WeakKeyDictionary()   # U-Net -> {input signature: its TorchScript trace}
+
+
+def _traced(unet: nn.Module, x: torch.Tensor, s: torch.Tensor):
+    """The U-Net traced once per input signature, for sampling: a chunk calls it num_steps times at batch 1, where
+    Python's per-module overhead dominates; the trace halved one call here (6.3 → 3.3 ms, 1 thread). The trace
+    shares the module's parameters, so later weight updates (training, EMA, load_state_dict) reach it."""
+    key = (tuple(x.shape), tuple(s.shape), x.dtype, s.dtype, str(x.device))
+    traces = _TRACES.setdefault(unet, {})
+    if key not in traces:
+        t = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
+        with warnings.catch_warnings():   # deprecated in favour of torch.compile, which compiles C++ at first use
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            traces[key] = torch.jit.trace(unet, (x, t, s), check_trace=False)
+    return traces[key]
 
 
 def _norm(v):
@@ -631,7 +662,7 @@ def synthetic_obs(cfg: PlannerConfig, batch: int, generator: torch.Generator | N
     if cfg.use_tracks:
         obs["tracks"] = r(B, To, V, cfg.n_points, cfg.track_horizon, 2)
     if cfg.text_dim:
-        obs["text"] = r(B, To, cfg.text_dim)
+        obs["text"] = r(B, To, 12, cfg.text_dim)
     if cfg.proprio_dim:
         obs["proprio"] = r(B, To, cfg.proprio_dim)
     return obs

@@ -1128,7 +1128,7 @@ def _planner_obs(cfg, B, rgb_hw=40, dhw=6):
            "layout": torch.rand(B, To, V, 1, 16, 16), "tracks": torch.rand(B, To, V, cfg.n_points, cfg.track_horizon, 2),
            "proprio": torch.randn(B, To, cfg.proprio_dim)}
     if cfg.text_dim:
-        obs["text"] = torch.randn(B, To, cfg.text_dim)
+        obs["text"] = torch.randn(B, To, 5, cfg.text_dim)
     return obs
 
 
@@ -1140,7 +1140,7 @@ def test_planner_shapes_every_variant(variant):
     model = planner.DAP(cfg)
     obs = {k: v for k, v in _planner_obs(cfg, 3).items() if k in model.expected_shapes()}
     s = model.encode(obs)
-    assert s.shape == (3, cfg.n_obs_steps * (cfg.width + cfg.proprio_dim))
+    assert s.shape == (3, cfg.n_obs_steps * (cfg.width + cfg.width + cfg.proprio_dim))   # CLS ‖ instruction ‖ proprio
     loss = model.compute_loss(obs, torch.randn(3, cfg.horizon, cfg.action_dim))
     assert loss.dim() == 0 and torch.isfinite(loss)
     loss.backward()
@@ -1167,7 +1167,7 @@ def test_planner_switched_off_modality_has_no_parameters():
     # and a switched-off modality is not even asked for
     dp = planner.DAP(_planner_small(**planner.VARIANTS["dp"]))
     assert set(dp.expected_shapes()) == {"rgb", "text", "proprio"}
-    assert count(planner.DAP(_planner_small(text_dim=0)), "text_proj") == 0 < count(full, "text_proj")
+    assert count(planner.DAP(_planner_small(text_dim=0)), "text_mlp") == 0 < count(full, "text_mlp")
 
 
 def test_planner_presets():
@@ -1260,7 +1260,10 @@ def _planner_toy_data(n, g, horizon=8, action_dim=2, via="tracks"):
     tracks = (start + step * torch.linspace(0, 1, 16).view(1, 1, 1, 1, 16, 1)).expand(n, 2, 1, 4, 16, 2)
     obs = {"tracks": tracks.contiguous()}
     if via == "text":
-        obs["text"] = torch.randn(3, 16, generator=torch.Generator().manual_seed(3))[cond][:, None].expand(n, 2, 16)
+        words = torch.randn(3, 4, 16, generator=torch.Generator().manual_seed(3))
+        words[:, 1:3] = words[0, 1:3]                                       # instructions share most words
+        words[:, 3] = 0                                                     # and padding
+        obs["text"] = words[cond][:, None].expand(n, 2, 4, 16)
     return obs, actions, cond, modes
 
 
@@ -1302,6 +1305,24 @@ def test_planner_learns_conditional_and_bimodal_chunks(via):
 
 
 # ------------------------------------------------------------------------------------------------------- bad input
+def test_planner_traced_sampling_matches_the_module_after_weight_updates():
+    torch.manual_seed(0)
+    cfg = _planner_small()
+    model, other = planner.DAP(cfg).eval(), planner.DAP(cfg)
+    obs = _planner_obs(cfg, 2)
+
+    def eager():
+        s = model.encode(obs)
+        x_T = torch.randn((2, cfg.horizon, cfg.action_dim), generator=torch.Generator().manual_seed(5))
+        with torch.no_grad():
+            x0 = model.scheduler.sample(lambda x, t: model.unet(x, t, s), x_T, 8, "ddim")
+        return model.unnormalize_actions(x0)
+    for _ in range(2):   # the second pass runs the trace made by the first, after a weight change
+        got = model.predict_action(obs, 8, "ddim", torch.Generator().manual_seed(5))
+        assert torch.allclose(got, eager(), atol=1e-5)
+        model.load_state_dict(other.state_dict())
+
+
 def test_planner_bad_shapes_raise_clear_errors():
     cfg = _planner_small()
     model = planner.DAP(cfg)
