@@ -364,6 +364,9 @@ class DAP(nn.Module):
             # embedded and max-pooled: ten spatial instructions share 13 of 14 words, and their mean vectors had
             # cosine 0.97-0.99, a signal 3,000 steps did not learn to read.
             self.text_mlp = nn.Sequential(nn.Linear(cfg.text_dim, w), nn.GELU(), nn.Linear(w, w))
+            # unit scale, as ln_f gives the CLS: unnormalised, the pooled feature entered s at 1/10 of its size
+            # (mean |x| 0.06 against 0.7) and 1,500 steps had not learned to use it
+            self.ln_text = nn.LayerNorm(w)
         self.cls = nn.Parameter(torch.randn(w) * 0.02)
         self.type_emb = nn.Parameter(torch.randn(4, w) * 0.02)                  # cls, spatial, track, instruction
         self.blocks = nn.ModuleList([_Block(w, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.layers)])
@@ -469,7 +472,7 @@ class DAP(nn.Module):
             words = obs["text"].float().flatten(0, 1)                             # (B·To, L, text_dim)
             pad = words.abs().sum(-1, keepdim=True) == 0
             instr = self.text_mlp(words).masked_fill(pad, float("-inf")).amax(1)  # (B·To, w)
-            instr = instr.masked_fill(pad.all(1), 0.0)                            # no words at all: a zero feature
+            instr = self.ln_text(instr.masked_fill(pad.all(1), 0.0))              # no words at all: a constant
             tokens.append((instr + self.type_emb[3])[:, None])
         x = torch.cat([(self.cls + self.type_emb[0]).expand(B * To, 1, w), *tokens], dim=1)
         for blk in self.blocks:

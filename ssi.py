@@ -1082,7 +1082,7 @@ def result_setting(result: dict) -> dict:
 def result_path(result: dict, folder: str = "results") -> str:
     st = result_setting(result)
     return os.path.join(folder, f"{result['suite']}-{result['variant']}-{result['seed']}-d{st['demos']}-s{st['steps']}-"
-                                f"{st['preset']}-{st['robot']}-{result['commit']}.json")
+                                f"{st['preset']}-{st['robot']}-{result.get('train_commit', result['commit'])}.json")
 
 
 def write_result(result: dict, folder: str = "results") -> str:
