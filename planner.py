@@ -25,7 +25,8 @@ Public API
 obs is a dict of float32 tensors; only the enabled modalities are needed:
     "rgb" (B, To, V, 3, H, W) in [0, 1]   "depth" (B, To, V, C, h, w)   "layout" (B, To, V, 1, h, w) in [0, 1]
     "tracks" (B, To, V, N, H', 2) (x, y) in [0, 1]   "proprio" (B, To, d_p)
-    "text" (B, To, L, text_dim): the instruction's frozen word tokens, all-zero rows = padding, repeated per step
+    "text" (B, To, text_dim): one frozen vector for the instruction (ATM's policy takes BERT's pooled output; ssi.py
+    passes the mean of its word tokens), repeated per step; min-max normalised like proprio
 Image inputs of any resolution are resized to the config's size (a no-op when the caller caches at that size).
 
 Example
@@ -61,7 +62,7 @@ class PlannerConfig:
     n_action_steps: int = 8              # executed per chunk: pred[To-1 : To-1+n_action_steps]
     action_dim: int = 7
     proprio_dim: int = 9                 # 0 = no proprio; the lead sets the simulator's size
-    text_dim: int = 64                   # size of a word token; 0 = no instruction input (single-task use)
+    text_dim: int = 64                   # instruction vector; 0 = no instruction input (single-task use)
     use_rgb: bool = True
     use_depth: bool = True
     use_layout: bool = True
@@ -360,13 +361,12 @@ class DAP(nn.Module):
             self.track_mlp = nn.Sequential(nn.Linear(2 * cfg.track_horizon, w), nn.GELU(), nn.Linear(w, w))
             self.track_view = nn.Parameter(torch.randn(V, w) * 0.02)            # the start point carries position
         if cfg.text_dim:
-            # A multi-task planner must know its task (the goal suite has one scene for ten goals). Each word is
-            # embedded and max-pooled: ten spatial instructions share 13 of 14 words, and their mean vectors had
-            # cosine 0.97-0.99, a signal 3,000 steps did not learn to read.
+            # A multi-task planner must know its task (the goal suite has one scene for ten goals). The ten spatial
+            # instructions share 13 of 14 words: their mean word vectors have cosine 0.97-0.99, and fed raw the
+            # planner had not told them apart after 3,000 steps. Min-max normalised over the training
+            # instructions (set_normalizer), each dimension spans [-1, 1] and the words that differ are the signal.
             self.text_mlp = nn.Sequential(nn.Linear(cfg.text_dim, w), nn.GELU(), nn.Linear(w, w))
-            # unit scale, as ln_f gives the CLS: unnormalised, the pooled feature entered s at 1/10 of its size
-            # (mean |x| 0.06 against 0.7) and 1,500 steps had not learned to use it
-            self.ln_text = nn.LayerNorm(w)
+            self.ln_text = nn.LayerNorm(w)   # unit scale, as ln_f gives the CLS
         self.cls = nn.Parameter(torch.randn(w) * 0.02)
         self.type_emb = nn.Parameter(torch.randn(4, w) * 0.02)                  # cls, spatial, track, instruction
         self.blocks = nn.ModuleList([_Block(w, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.layers)])
@@ -378,6 +378,8 @@ class DAP(nn.Module):
         self.register_buffer("action_offset", torch.zeros(cfg.action_dim))
         self.register_buffer("proprio_scale", torch.ones(cfg.proprio_dim))
         self.register_buffer("proprio_offset", torch.zeros(cfg.proprio_dim))
+        self.register_buffer("text_scale", torch.ones(cfg.text_dim))
+        self.register_buffer("text_offset", torch.zeros(cfg.text_dim))
 
     @property
     def s_dim(self) -> int:
@@ -386,13 +388,16 @@ class DAP(nn.Module):
 
     # ---- normaliser
     @torch.no_grad()
-    def set_normalizer(self, actions: torch.Tensor, proprio: torch.Tensor | None = None) -> None:
-        """Fit min-max -> [-1, 1] on all training actions (..., action_dim) and proprio (..., proprio_dim)."""
+    def set_normalizer(self, actions: torch.Tensor, proprio: torch.Tensor | None = None,
+                       text: torch.Tensor | None = None) -> None:
+        """Fit min-max -> [-1, 1] on all training actions (..., action_dim), proprio (..., proprio_dim) and
+        instruction vectors (..., text_dim)."""
         pairs = [("action", actions, self.cfg.action_dim)]
-        if self.cfg.proprio_dim:
-            if proprio is None:
-                raise ValueError(f"set_normalizer: proprio (N, {self.cfg.proprio_dim}) is required")
-            pairs.append(("proprio", proprio, self.cfg.proprio_dim))
+        for name, x, d in [("proprio", proprio, self.cfg.proprio_dim), ("text", text, self.cfg.text_dim)]:
+            if d:
+                if x is None:
+                    raise ValueError(f"set_normalizer: {name} (N, {d}) is required")
+                pairs.append((name, x, d))
         for name, x, d in pairs:
             if x.shape[-1] != d or not x.is_floating_point() or x.numel() == 0:
                 raise ValueError(f"set_normalizer: {name} expected (N, {d}) float, got {tuple(x.shape)} {x.dtype}")
@@ -425,7 +430,7 @@ class DAP(nn.Module):
         if c.use_tracks:
             out["tracks"] = (c.views, c.n_points, c.track_horizon, 2)
         if c.text_dim:
-            out["text"] = ("L", c.text_dim)
+            out["text"] = (c.text_dim,)
         if c.proprio_dim:
             out["proprio"] = (c.proprio_dim,)
         return out
@@ -469,11 +474,8 @@ class DAP(nn.Module):
             tr = self.track_mlp(obs["tracks"].float().flatten(-2) * 2 - 1)       # (B, To, V, N, w)
             tokens.append((tr + self.track_view[:, None] + self.type_emb[2]).reshape(B * To, -1, w))
         if c.text_dim:
-            words = obs["text"].float().flatten(0, 1)                             # (B·To, L, text_dim)
-            pad = words.abs().sum(-1, keepdim=True) == 0
-            instr = self.text_mlp(words).masked_fill(pad, float("-inf")).amax(1)  # (B·To, w)
-            instr = self.ln_text(instr.masked_fill(pad.all(1), 0.0))              # no words at all: a constant
-            tokens.append((instr + self.type_emb[3])[:, None])
+            instr = self.ln_text(self.text_mlp(obs["text"].float().flatten(0, 1) * self.text_scale + self.text_offset))
+            tokens.append((instr + self.type_emb[3])[:, None])                    # (B·To, 1, w)
         x = torch.cat([(self.cls + self.type_emb[0]).expand(B * To, 1, w), *tokens], dim=1)
         for blk in self.blocks:
             x = blk(x)
@@ -665,7 +667,7 @@ def synthetic_obs(cfg: PlannerConfig, batch: int, generator: torch.Generator | N
     if cfg.use_tracks:
         obs["tracks"] = r(B, To, V, cfg.n_points, cfg.track_horizon, 2)
     if cfg.text_dim:
-        obs["text"] = r(B, To, 12, cfg.text_dim)
+        obs["text"] = r(B, To, cfg.text_dim)
     if cfg.proprio_dim:
         obs["proprio"] = r(B, To, cfg.proprio_dim)
     return obs

@@ -106,13 +106,10 @@ def text_features(texts: list[str], dim: int = TEXT_DIM, max_words: int = MAX_WO
 
 
 @functools.lru_cache(maxsize=256)
-def instruction_tokens(text: str, backend: str = "hash") -> torch.Tensor:
-    """The planner's view of an instruction: its frozen tokens padded with zero rows to (MAX_WORDS, TEXT_DIM)."""
+def instruction_vector(text: str, backend: str = "hash") -> torch.Tensor:
+    """The planner's view of an instruction: the mean of its frozen word tokens, (TEXT_DIM,)."""
     tok, msk = text_features([text], backend=backend)
-    out = torch.zeros(MAX_WORDS, TEXT_DIM)
-    n = min(MAX_WORDS, tok.shape[1])
-    out[:n] = (tok[0] * msk[0, :, None])[:n]
-    return out
+    return (tok[0] * msk[0, :, None]).sum(0) / msk[0].sum()
 
 
 def _bert_features(texts: list[str], path: str, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -650,7 +647,7 @@ def build_ssi_cache(composer: PerceptionComposer | None, files: list[tuple[str, 
             parts["tracks"].append(out["tracks"].half().cpu())
         parts["proprio"].append(ep["proprio"])
         parts["actions"].append(ep["actions"])
-        parts["text"].append(instruction_tokens(ep["instruction"], text_backend)[None])   # one per episode
+        parts["text"].append(instruction_vector(ep["instruction"], text_backend)[None])   # one per episode
         lengths.append(len(rgb))
     if composer is not None:                                                # tasks name different numbers of objects
         k = max(b.shape[2] for b in parts["boxes"])
@@ -727,7 +724,7 @@ def planner_batch(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig, g: torc
             tracks = tracks + shift[:, :, :, None, None]
         gain = 1 + (torch.rand(B, 1, V, 1, 1, 1, generator=g) * 2 - 1) * 0.2        # brightness jitter
         rgb = (rgb * gain).clamp(0, 1)
-    text = cache["text"][ep][:, None].expand(-1, To, -1, -1)
+    text = cache["text"][ep][:, None].expand(-1, To, -1)
     obs = planner_obs(rgb, dep, boxes, scores, tracks, cache["proprio"][o], text, pcfg, cache["image_size"])
     return {k: v.to(device) for k, v in obs.items()}, a.to(device)
 
@@ -759,7 +756,7 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
     rank, world = distributed()
     torch.manual_seed(tc.seed)                       # identical initial weights on every rank
     model = planner.DAP(pcfg).to(device)
-    model.set_normalizer(cache["actions"], cache["proprio"])
+    model.set_normalizer(cache["actions"], cache["proprio"], cache["text"])
     ema = planner.EMA(model, pcfg.ema_power, pcfg.ema_max)
     opt, sched = planner.make_optimizer(model, tc.steps)
     g = torch.Generator().manual_seed(tc.seed * 7919 + rank)
@@ -806,7 +803,7 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
 # task set (it never sees actions, so every planner variant and seed shares it) under runs/_perception/, and
 # copied into each run folder.
 
-CACHE_VERSION = 2   # 2: the instruction's tokens per episode; a cache of another version is rebuilt, not misread
+CACHE_VERSION = 2   # 2: the instruction vector per episode; a cache of another version is rebuilt, not misread
 PERCEPTION_FIELDS = ("suite", "robot", "preset", "perception_demos", "depth_steps", "layout_steps", "motion_steps",
                      "perception_batch", "frame_stride", "motion_stride", "motion_size", "text_backend")
 
@@ -938,7 +935,7 @@ def perceive(composer: PerceptionComposer | None, obs: dict, phrases: list[str],
     import torch.nn.functional as F
     x = _float_frames(obs["rgb"][None], device)                             # (1, V, 3, H, W)
     rgb = F.interpolate(x[0], size=(pcfg.image_size,) * 2, mode="bilinear", antialias=True)
-    text = instruction_tokens(obs["instruction"], text_backend).to(device)
+    text = instruction_vector(obs["instruction"], text_backend).to(device)
     if not reads_ssi(pcfg):                                                # dp reads RGB + proprio only
         return planner_obs(rgb, None, None, None, None, obs["proprio"].to(device), text, pcfg, x.shape[-1]), {}
     ssi = composer(x, [obs["instruction"]], [phrases], generator=g)

@@ -1128,7 +1128,7 @@ def _planner_obs(cfg, B, rgb_hw=40, dhw=6):
            "layout": torch.rand(B, To, V, 1, 16, 16), "tracks": torch.rand(B, To, V, cfg.n_points, cfg.track_horizon, 2),
            "proprio": torch.randn(B, To, cfg.proprio_dim)}
     if cfg.text_dim:
-        obs["text"] = torch.randn(B, To, 5, cfg.text_dim)
+        obs["text"] = torch.randn(B, To, cfg.text_dim)
     return obs
 
 
@@ -1260,10 +1260,10 @@ def _planner_toy_data(n, g, horizon=8, action_dim=2, via="tracks"):
     tracks = (start + step * torch.linspace(0, 1, 16).view(1, 1, 1, 1, 16, 1)).expand(n, 2, 1, 4, 16, 2)
     obs = {"tracks": tracks.contiguous()}
     if via == "text":
-        words = torch.randn(3, 4, 16, generator=torch.Generator().manual_seed(3))
-        words[:, 1:3] = words[0, 1:3]                                       # instructions share most words
-        words[:, 3] = 0                                                     # and padding
-        obs["text"] = words[cond][:, None].expand(n, 2, 4, 16)
+        # three instruction vectors 98% alike, as the suites' instructions (they share most of their words)
+        g3 = torch.Generator().manual_seed(3)
+        vec = torch.randn(16, generator=g3) + 0.02 * torch.randn(3, 16, generator=g3)
+        obs["text"] = vec[cond][:, None].expand(n, 2, 16)
     return obs, actions, cond, modes
 
 
@@ -1277,7 +1277,7 @@ def test_planner_learns_conditional_and_bimodal_chunks(via):
                                     lr=3e-3, warmup=20, text_dim=16 if via == "text" else 0)
     model = planner.DAP(cfg)
     obs, actions, _, _ = _planner_toy_data(2048, g, via=via)
-    model.set_normalizer(actions)
+    model.set_normalizer(actions, text=obs["text"][:, 0] if via == "text" else None)
     steps = 250
     opt, sched = planner.make_optimizer(model, total_steps=steps)
     losses = []
@@ -1343,13 +1343,15 @@ def test_planner_bad_shapes_raise_clear_errors():
     with pytest.raises(ValueError, match=r"actions: expected shape \(B, 16, 7\)"):
         model.compute_loss(obs, torch.rand(2, 8, 7))
     with pytest.raises(ValueError, match="proprio"):
-        model.set_normalizer(torch.rand(10, 7), torch.rand(10, 4))
+        model.set_normalizer(torch.rand(10, 7), torch.rand(10, 4), torch.rand(10, 8))
+    with pytest.raises(ValueError, match="text"):
+        model.set_normalizer(torch.rand(10, 7), torch.rand(10, 5))
 
 
 def test_planner_state_dict_roundtrip_and_foreign_refused():
     cfg = _planner_small()
     model = planner.DAP(cfg)
-    model.set_normalizer(torch.rand(50, 7) * 3, torch.rand(50, 5))
+    model.set_normalizer(torch.rand(50, 7) * 3, torch.rand(50, 5), torch.rand(50, 8))
     buf = io.BytesIO()
     torch.save(model.state_dict(), buf)
     buf.seek(0)
@@ -1357,7 +1359,7 @@ def test_planner_state_dict_roundtrip_and_foreign_refused():
     other = planner.DAP(cfg)
     other.load_state_dict(sd)
     assert torch.equal(other.action_scale, model.action_scale)          # the normaliser travels with the weights
-    assert torch.equal(other.proprio_offset, model.proprio_offset)
+    assert torch.equal(other.proprio_offset, model.proprio_offset) and torch.equal(other.text_scale, model.text_scale)
     obs = _planner_obs(cfg, 2)
     g = lambda: torch.Generator().manual_seed(5)   # noqa: E731
     assert torch.allclose(model.predict_action(obs, 4, generator=g()), other.predict_action(obs, 4, generator=g()))
@@ -1375,7 +1377,7 @@ def test_planner_normalizer_maps_to_unit_range():
     model = planner.DAP(_planner_small())
     a = torch.rand(100, 16, 7) * torch.tensor([0.1, 0.1, 0.1, 0.5, 0.5, 0.5, 2.0]) - 0.05
     a[..., 5] = 0.3                                                                  # a constant dimension
-    model.set_normalizer(a, torch.randn(100, 5))
+    model.set_normalizer(a, torch.randn(100, 5), torch.randn(10, 8))
     n = model.normalize_actions(a)
     assert n[..., :5].min() == pytest.approx(-1, abs=1e-5) and n[..., :5].max() == pytest.approx(1, abs=1e-5)
     assert torch.allclose(n[..., 5], torch.zeros(()))                                # centred, not blown up
