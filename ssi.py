@@ -24,6 +24,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import time
@@ -265,7 +266,8 @@ class TrainConfig:
     motion_size: int = 64           # motion training frames are kept at this size (the cpu model's input)
     boxes_per_phrase: int = 4       # LGOL boxes kept per phrase (a suite has at most two identical objects)
     shift: float = 4 / 128          # planner augmentation: ±4 px at 128², the same on RGB, D, B and T
-    ddim_steps: int = 16
+    ddim_steps: int = 16            # rollouts sample with DDIM-16 (the paper's robot setting); eval --sampler ddpm100
+                                    # is the paper's simulation setting
     checkpoint_every: int = 500
     text_backend: str = "hash"
 
@@ -979,12 +981,21 @@ def write_video(frames: list[torch.Tensor], path: str, fps: int = 20) -> None:
     os.replace(f"{path}.tmp.mp4", path)
 
 
+def parse_sampler(text: str) -> tuple[str, int]:
+    """'ddim16' -> ("ddim", 16); 'ddpm100' -> ("ddpm", 100)."""
+    m = re.fullmatch(r"(ddim|ddpm)(\d+)", text)
+    if not m or not 1 <= int(m.group(2)) <= 100:
+        raise ValueError(f"sampler {text!r}: expected ddim<N> or ddpm<N> with N in 1..100, e.g. ddim16, ddpm100")
+    return m.group(1), int(m.group(2))
+
+
 def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig, seed: int, device,
-            video: str | None = None) -> tuple[bool, int]:
+            video: str | None = None, sampler: str = "ddim16") -> tuple[bool, int]:
     """One episode; returns (success, control steps)."""
     obs, info = env.reset(seed=seed)
     g = torch.Generator().manual_seed(seed)
-    policy = planner.Policy(model, num_steps=tc.ddim_steps, method="ddim",
+    method, steps = parse_sampler(sampler)
+    policy = planner.Policy(model, num_steps=steps, method=method,
                             generator=torch.Generator(device=device).manual_seed(seed))
     phrases = task_phrases(tc.suite, task)
     pcfg, frames, steps = model.cfg, [], 0
@@ -1005,9 +1016,11 @@ def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig
     return bool(info["success"]), steps
 
 
-def evaluate(run: str, episodes: int, seed: int, device, video: bool = False) -> dict:
+def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sampler: str | None = None) -> dict:
     from tqdm import tqdm
     tc, cfgs = load_config(run)
+    sampler = sampler or f"ddim{tc.ddim_steps}"
+    parse_sampler(sampler)
     composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if reads_ssi(cfgs["planner"]) else None
     model = planner.DAP(cfgs["planner"])
     model.load_state_dict(load_file(os.path.join(run, "planner.pt"), "planner weights"))
@@ -1023,7 +1036,7 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False) ->
             vid = os.path.join(run, "videos", f"{name}-{i}.mp4") if video and i < 2 else None
             if vid:
                 os.makedirs(os.path.dirname(vid), exist_ok=True)
-            ok, n = rollout(env, k, composer, model, tc, eval_seed(k, i, seed), device, vid)
+            ok, n = rollout(env, k, composer, model, tc, eval_seed(k, i, seed), device, vid, sampler)
             wins += ok
             total_steps += n
             bar.update(1)
@@ -1033,9 +1046,11 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False) ->
     bar.close()
     mean = sum(per_task.values()) / len(per_task)
     return {"suite": tc.suite, "robot": tc.robot, "variant": tc.variant, "seed": tc.seed, "eval_seed": seed,
-            "demos": tc.demos, "steps": tc.steps, "preset": tc.preset, "episodes": episodes, "tasks": per_task,
+            "demos": tc.demos, "steps": tc.steps, "preset": tc.preset, "sampler": sampler, "episodes": episodes,
+            "tasks": per_task,
             "mean": mean, "wall_s": round(time.time() - t0, 1), "control_steps": total_steps, "run": run,
-            "commit": git_commit(), "train_commit": _run_commit(run)}
+            "commit": git_commit(), "train_commit": _run_commit(run),
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
 def _run_commit(run: str) -> str:
@@ -1053,7 +1068,7 @@ def success_table(result: dict) -> str:
 def cmd_eval(a) -> int:
     if not os.path.isdir(a.run):
         raise ValueError(f"--run {a.run}: no such run folder (runs are made by python ssi.py train)")
-    result = evaluate(a.run, a.episodes, a.seed, torch.device(a.device), a.video)
+    result = evaluate(a.run, a.episodes, a.seed, torch.device(a.device), a.video, a.sampler)
     print(success_table(result))
     base = os.path.join(a.run, f"eval-{a.seed}")
     atomic_write_text(json.dumps(result, indent=1) + "\n", base + ".json")
@@ -1067,19 +1082,21 @@ def cmd_eval(a) -> int:
 # files only, so the protocol can be completed over several sittings and every cell says how many seeds it holds.
 # The setting (demos, planner steps, preset, robot) keys both the file name and the table row: budgets never mix.
 
-RESULT_SETTING = ("demos", "steps", "preset", "robot")
+RESULT_SETTING = ("demos", "steps", "preset", "robot", "sampler")
 
 
 def result_setting(result: dict) -> dict:
     """The result's setting, TrainConfig's defaults for the fields it lacks."""
     tc = TrainConfig()
-    return {k: result.get(k, getattr(tc, k)) for k in RESULT_SETTING}
+    default = {**{k: getattr(tc, k) for k in RESULT_SETTING if hasattr(tc, k)}, "sampler": f"ddim{tc.ddim_steps}"}
+    return {k: result.get(k, default[k]) for k in RESULT_SETTING}
 
 
 def result_path(result: dict, folder: str = "results") -> str:
     st = result_setting(result)
+    sampler = "" if st["sampler"] == result_setting({})["sampler"] else f"-{st['sampler']}"
     return os.path.join(folder, f"{result['suite']}-{result['variant']}-{result['seed']}-d{st['demos']}-s{st['steps']}-"
-                                f"{st['preset']}-{st['robot']}-{result.get('train_commit', result['commit'])}.json")
+                                f"{st['preset']}-{st['robot']}{sampler}-{result.get('train_commit', result['commit'])}.json")
 
 
 def write_result(result: dict, folder: str = "results") -> str:
@@ -1090,13 +1107,16 @@ def write_result(result: dict, folder: str = "results") -> str:
 
 def results_table(folder: str = "results") -> str:
     """Mean ± sd over training seeds per (variant, setting) row and suite. A setting other than the defaults gets
-    its own row; a seed evaluated twice counts once (its newest file)."""
+    its own row; a seed evaluated twice counts once (its newest result, by the time it records: a fresh clone gives
+    every file the same mtime)."""
     default = result_setting({})
     by_seed: dict[tuple[str, str], dict[int, float]] = {}
     files = [f for f in os.listdir(folder) if f.endswith(".json")] if os.path.isdir(folder) else []
-    for f in sorted(files, key=lambda f: (os.path.getmtime(os.path.join(folder, f)), f)):
+    results = []
+    for f in files:
         with open(os.path.join(folder, f)) as fh:
-            r = json.load(fh)
+            results.append((json.load(fh), os.path.getmtime(os.path.join(folder, f)), f))
+    for r, _, _ in sorted(results, key=lambda x: (x[0].get("finished", ""), x[1], x[2])):
         setting = [f"{v} {k}" for k, v in result_setting(r).items() if v != default[k]]
         row = r["variant"] + (f" ({', '.join(setting)})" if setting else "")
         by_seed.setdefault((row, r["suite"]), {})[r.get("seed", 0)] = 100 * r["mean"]
@@ -1248,6 +1268,14 @@ def _positive(s: str) -> int:
     return v
 
 
+def _sampler(s: str) -> str:
+    try:
+        parse_sampler(s)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return s
+
+
 def _nonneg(s: str) -> int:
     try:
         v = int(s)
@@ -1298,6 +1326,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--episodes", type=_positive, default=20, help="rollouts per task")
     q.add_argument("--seed", type=_nonneg, default=0)
     q.add_argument("--video", action="store_true", help="write MP4s with the SSI drawn over the frames")
+    q.add_argument("--sampler", type=_sampler, default=None, help="ddim<N> or ddpm<N> (default ddim16; the paper's simulation "
+                                                   "runs use ddpm100)")
     q.add_argument("--device", default="cpu")
     q.add_argument("--results", default="results", help="where the result JSON goes")
 

@@ -1534,6 +1534,7 @@ def test_ssi_eval_seeds_never_overlap_demo_seeds():
     (["train", "--variant", "bad"], "'bad'"),
     (["collect", "--robot", "r2d2"], "'r2d2'"),
     (["eval", "--run", "runs/missing"], "runs/missing"),
+    (["eval", "--run", "runs/missing", "--sampler", "euler9"], "'euler9'"),
 ])
 def test_ssi_cli_bad_input_is_one_line_exit_2(args, needle, tmp_path):
     r = _cli(args, tmp_path, timeout=120)
@@ -1615,3 +1616,10 @@ def test_ssi_results_table_marks_missing_cells(tmp_path):
     assert "| ssi | 70.0 (n=1) | 85.0 ± 7.1 (n=2) |" in table               # seed 0 re-evaluated: counted once
     assert "| ssi (100 steps) | — | 10.0 (n=1) |" in table                 # another budget: its own row
     assert "| dp | — | 50.0 (n=1) |" in table
+    # re-evaluations on a fresh clone (every file the same mtime): the newest recorded time wins, not the name
+    for commit, finished, mean in (("zz9", "2026-01-02T00:00:00Z", 0.3), ("aa1", "2026-01-03T00:00:00Z", 0.2)):
+        ssi.write_result({"suite": "goal", "variant": "dp", "seed": 0, "commit": commit, "mean": mean,
+                          "finished": finished}, str(tmp_path))
+    for f in tmp_path.iterdir():
+        os.utime(f, (1e9, 1e9))
+    assert "| dp | — | 20.0 (n=1) |" in ssi.results_table(str(tmp_path))
