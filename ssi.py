@@ -1070,7 +1070,8 @@ def cmd_eval(a) -> int:
         raise ValueError(f"--run {a.run}: no such run folder (runs are made by python ssi.py train)")
     result = evaluate(a.run, a.episodes, a.seed, torch.device(a.device), a.video, a.sampler)
     print(success_table(result))
-    base = os.path.join(a.run, f"eval-{a.seed}")
+    sampler = "" if result["sampler"] == result_setting({})["sampler"] else f"-{result['sampler']}"
+    base = os.path.join(a.run, f"eval-{a.seed}{sampler}")   # another sampler's evaluation is kept, not overwritten
     atomic_write_text(json.dumps(result, indent=1) + "\n", base + ".json")
     atomic_write_text("task,success\n" + "".join(f"{k},{v}\n" for k, v in result["tasks"].items()), base + ".csv")
     print(f"wrote {base}.json, {base}.csv and {write_result(result, a.results)}")
