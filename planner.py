@@ -15,7 +15,7 @@ Two halves:
 
 Public API
     PlannerConfig.paper(**overrides) / PlannerConfig.cpu(**overrides); VARIANTS (switch sets for the experiments)
-    DAP(cfg): set_normalizer(actions, proprio), encode(obs) -> s_t, compute_loss(obs, actions) -> loss,
+    DAP(cfg): set_normalizer(actions, proprio, text), encode(obs) -> s_t, compute_loss(obs, actions) -> loss,
               predict_action(obs, num_steps=16, method="ddim", generator=None) -> (B, H, 7) in real units
     NoiseScheduler(num_train_steps=100): alphas_cumprod, add_noise(x0, noise, t), sample(eps_fn, x_T, num_steps, ...)
     EMA(model), make_optimizer(model, total_steps) -> (AdamW, LambdaLR), train_step(model, ema, opt, sched, obs, actions)
@@ -31,7 +31,7 @@ Image inputs of any resolution are resized to the config's size (a no-op when th
 
 Example
     cfg = PlannerConfig.cpu(proprio_dim=17, depth_channels=32, text_dim=64)
-    model = DAP(cfg); model.set_normalizer(all_actions, all_proprio)
+    model = DAP(cfg); model.set_normalizer(all_actions, all_proprio, all_instruction_vectors)
     ema = EMA(model); opt, sched = make_optimizer(model, total_steps=5000)
     for obs, actions in batches: train_step(model, ema, opt, sched, obs, actions)
     policy = Policy(ema.model); policy.reset(); action = policy.act(obs_step)
