@@ -271,6 +271,11 @@ class TrainConfig:
     checkpoint_every: int = 500
     text_backend: str = "hash"
 
+    @property
+    def sampler(self) -> str:
+        """The rollouts' default sampler, as eval --sampler spells it."""
+        return f"ddim{self.ddim_steps}"
+
 
 def module_configs(tc: TrainConfig) -> dict:
     paper = tc.preset == "paper"
@@ -994,8 +999,8 @@ def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig
     """One episode; returns (success, control steps)."""
     obs, info = env.reset(seed=seed)
     g = torch.Generator().manual_seed(seed)
-    method, steps = parse_sampler(sampler)
-    policy = planner.Policy(model, num_steps=steps, method=method,
+    method, n_steps = parse_sampler(sampler)
+    policy = planner.Policy(model, num_steps=n_steps, method=method,
                             generator=torch.Generator(device=device).manual_seed(seed))
     phrases = task_phrases(tc.suite, task)
     pcfg, frames, steps = model.cfg, [], 0
@@ -1019,7 +1024,7 @@ def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig
 def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sampler: str | None = None) -> dict:
     from tqdm import tqdm
     tc, cfgs = load_config(run)
-    sampler = sampler or f"ddim{tc.ddim_steps}"
+    sampler = sampler or tc.sampler
     parse_sampler(sampler)
     composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if reads_ssi(cfgs["planner"]) else None
     model = planner.DAP(cfgs["planner"])
@@ -1070,8 +1075,7 @@ def cmd_eval(a) -> int:
         raise ValueError(f"--run {a.run}: no such run folder (runs are made by python ssi.py train)")
     result = evaluate(a.run, a.episodes, a.seed, torch.device(a.device), a.video, a.sampler)
     print(success_table(result))
-    sampler = "" if result["sampler"] == result_setting({})["sampler"] else f"-{result['sampler']}"
-    base = os.path.join(a.run, f"eval-{a.seed}{sampler}")   # another sampler's evaluation is kept, not overwritten
+    base = os.path.join(a.run, f"eval-{a.seed}{sampler_tag(result['sampler'])}")   # another sampler's: its own file
     atomic_write_text(json.dumps(result, indent=1) + "\n", base + ".json")
     atomic_write_text("task,success\n" + "".join(f"{k},{v}\n" for k, v in result["tasks"].items()), base + ".csv")
     print(f"wrote {base}.json, {base}.csv and {write_result(result, a.results)}")
@@ -1081,7 +1085,8 @@ def cmd_eval(a) -> int:
 # ---------------------------------------------------------------------------------------------------------------
 # Results: one JSON per (suite, variant, training seed, setting, commit) under results/; tables are built from these
 # files only, so the protocol can be completed over several sittings and every cell says how many seeds it holds.
-# The setting (demos, planner steps, preset, robot) keys both the file name and the table row: budgets never mix.
+# The setting (demos, planner steps, preset, robot, sampler) keys both the file name and the table row: budgets never
+# mix.
 
 RESULT_SETTING = ("demos", "steps", "preset", "robot", "sampler")
 
@@ -1089,15 +1094,19 @@ RESULT_SETTING = ("demos", "steps", "preset", "robot", "sampler")
 def result_setting(result: dict) -> dict:
     """The result's setting, TrainConfig's defaults for the fields it lacks."""
     tc = TrainConfig()
-    default = {**{k: getattr(tc, k) for k in RESULT_SETTING if hasattr(tc, k)}, "sampler": f"ddim{tc.ddim_steps}"}
-    return {k: result.get(k, default[k]) for k in RESULT_SETTING}
+    return {k: result.get(k, getattr(tc, k)) for k in RESULT_SETTING}
+
+
+def sampler_tag(sampler: str) -> str:
+    """'' for the default sampler (file names of earlier results stay valid), '-ddpm100' for another."""
+    return "" if sampler == TrainConfig().sampler else f"-{sampler}"
 
 
 def result_path(result: dict, folder: str = "results") -> str:
     st = result_setting(result)
-    sampler = "" if st["sampler"] == result_setting({})["sampler"] else f"-{st['sampler']}"
     return os.path.join(folder, f"{result['suite']}-{result['variant']}-{result['seed']}-d{st['demos']}-s{st['steps']}-"
-                                f"{st['preset']}-{st['robot']}{sampler}-{result.get('train_commit', result['commit'])}.json")
+                                f"{st['preset']}-{st['robot']}{sampler_tag(st['sampler'])}-"
+                                f"{result.get('train_commit', result['commit'])}.json")
 
 
 def write_result(result: dict, folder: str = "results") -> str:
@@ -1327,8 +1336,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--episodes", type=_positive, default=20, help="rollouts per task")
     q.add_argument("--seed", type=_nonneg, default=0)
     q.add_argument("--video", action="store_true", help="write MP4s with the SSI drawn over the frames")
-    q.add_argument("--sampler", type=_sampler, default=None, help="ddim<N> or ddpm<N> (default ddim16; the paper's simulation "
-                                                   "runs use ddpm100)")
+    q.add_argument("--sampler", type=_sampler, default=None,
+                   help="ddim<N> or ddpm<N> (default ddim16; the paper's simulation runs use ddpm100)")
     q.add_argument("--device", default="cpu")
     q.add_argument("--results", default="results", help="where the result JSON goes")
 
