@@ -97,6 +97,9 @@ class DepthNet(nn.Module):
         self.dec2 = _conv(cfg.feat_dim + w2, cfg.dec_dims[0])
         self.dec1 = _conv(cfg.dec_dims[0] + w1, cfg.dec_dims[1])
         self.head = nn.Conv2d(cfg.dec_dims[1], 1, 1)  # 1x1: a 3x3 with one output channel runs 10x slower here
+        # NHWC weights: oneDNN then runs the convs without reordering each layer; one 128² frame, 2 threads, here:
+        # 4.6 → 3.3 ms (the weights and the outputs are the same)
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """frames (B,V,3,H,W) float [0,1] -> features (B,V,C,H/8,W/8), rel_depth (B,V,1,H,W). Without a view axis

@@ -131,6 +131,9 @@ class Localiser(nn.Module):
         nn.init.zeros_(self.film.weight)
         nn.init.zeros_(self.film.bias)
         nn.init.constant_(self.out.bias[0], -math.log((1 - 0.1) / 0.1))  # CenterNet prior: few cells are centres
+        # NHWC weights: oneDNN then runs the convs without reordering each layer; detect on one 128² frame with
+        # one phrase, 2 threads, here: 6.0 → 4.6 ms (the same boxes)
+        self.to(memory_format=torch.channels_last)
 
     def features(self, frames: torch.Tensor) -> torch.Tensor:
         """(B,3,H,W) float [0,1] → phrase-free features (B, head_dim, ⌈H/4⌉, ⌈W/4⌉)."""

@@ -1327,7 +1327,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--data", default="data", help="where demonstrations are kept")
     q.add_argument("--batch", type=_positive, default=None, help="planner batch size (default 64)")
     q.add_argument("--perception-demos", type=_positive, default=None,
-                   help="labelled videos per task for depth/layout/motion (default 20)")
+                   help=f"labelled videos per task for depth/layout/motion (default {TrainConfig.perception_demos})")
     q.add_argument("--perception-steps", type=_positive, default=None,
                    help="training steps of each perception module (default: the config's)")
 
