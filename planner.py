@@ -252,8 +252,9 @@ class _CondResBlock(nn.Module):
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * cout))
         self.residual = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+    def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        """x (B, cin, L), film (B, 2·cout, 1) = this block's film(cond), computed by ConditionalUnet1D.films."""
+        scale, bias = film.chunk(2, dim=1)
         return self.block2(scale * self.block1(x) + bias) + self.residual(x)
 
 
@@ -280,19 +281,30 @@ class ConditionalUnet1D(nn.Module):
                                           nn.Identity() if last else nn.ConvTranspose1d(a, a, 4, 2, 1)]))
         self.final = nn.Sequential(_conv_block(down_dims[0], down_dims[0], k), nn.Conv1d(down_dims[0], action_dim, 1))
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def films(self, t: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Every residual block's FiLM input, (B, 2·C, 1) each, for steps t (B,) and condition (B, G). They depend
+        on t and the condition only, so a sampler computes those of all its steps in one batch."""
         g = torch.cat([self.step_emb(t), cond], dim=-1)
+        blocks = [b for level in self.down for b in level[:2]] + list(self.mid) + [b for level in self.up for b in level[:2]]
+        return tuple(b.film(g).unsqueeze(-1) for b in blocks)
+
+    def denoise(self, x: torch.Tensor, films: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """(B, H, A) noisy chunk and films(t, cond) -> predicted noise (B, H, A)."""
+        film = iter(films)
         x = x.transpose(1, 2)
         skips = []
         for res1, res2, down in self.down:
-            x = res2(res1(x, g), g)
+            x = res2(res1(x, next(film)), next(film))
             skips.append(x)
             x = down(x)
         for res in self.mid:
-            x = res(x, g)
+            x = res(x, next(film))
         for res1, res2, up in self.up:   # the finest skip is unused, as in Diffusion Policy
-            x = up(res2(res1(torch.cat([x, skips.pop()], dim=1), g), g))
+            x = up(res2(res1(torch.cat([x, skips.pop()], dim=1), next(film)), next(film)))
         return self.final(x).transpose(1, 2)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.denoise(x, self.films(t, cond))
 
 
 # ------------------------------------------------------------------------------------------------------ the fusion
@@ -515,8 +527,14 @@ class DAP(nn.Module):
         s = self.encode(obs)
         c = self.cfg
         x_T = torch.randn((s.shape[0], c.horizon, c.action_dim), generator=generator, device=s.device)
-        unet = _traced(self.unet, x_T, s)
-        x0 = self.scheduler.sample(lambda x, t: unet(x, t, s), x_T, num_steps, method, generator)
+        # the FiLM inputs of all sampling steps in one batch, then per step only the convolutions run: one chunk
+        # (cpu preset, 2 threads, here) DDIM-16 56 → 50 ms, DDPM-100 336 → 291 ms
+        steps = self.scheduler.timesteps(num_steps)
+        B = s.shape[0]
+        films = self.unet.films(torch.tensor(steps, device=s.device).repeat_interleave(B), s.repeat(len(steps), 1))
+        film_of = {t: tuple(f[i * B:(i + 1) * B] for f in films) for i, t in enumerate(steps)}
+        denoise = _traced(self.unet, x_T, film_of[steps[0]])
+        x0 = self.scheduler.sample(lambda x, t: denoise(x, film_of[int(t[0])]), x_T, num_steps, method, generator)
         return self.unnormalize_actions(x0)
 
     # ---- saving: the config travels in the state_dict, so a foreign file is refused by name, not by a size error
@@ -537,21 +555,20 @@ class DAP(nn.Module):
         return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
 
-_TRACES = weakref.WeakKeyDictionary()   # U-Net -> {input signature: its TorchScript trace}
+_TRACES = weakref.WeakKeyDictionary()   # U-Net -> {input signature: its TorchScript trace of denoise}
 
 
-def _traced(unet: nn.Module, x: torch.Tensor, s: torch.Tensor):
-    """The U-Net traced once per input signature, for sampling: a chunk calls it num_steps times at batch 1, where
-    Python's per-module overhead dominates; the trace halved one call here (6.3 → 3.3 ms, 1 thread). The trace
-    shares the module's parameters, so later weight updates (training, EMA, load_state_dict) reach it."""
-    key = (tuple(x.shape), tuple(s.shape), x.dtype, s.dtype, str(x.device))
+def _traced(unet: "ConditionalUnet1D", x: torch.Tensor, films: tuple[torch.Tensor, ...]):
+    """unet.denoise traced once per input signature, for sampling: a chunk calls it num_steps times at batch 1,
+    where Python's per-module overhead dominates; the trace halved one call here (6.3 → 3.3 ms, 1 thread). The
+    trace shares the module's parameters, so later weight updates (training, EMA, load_state_dict) reach it."""
+    key = (tuple(x.shape), x.dtype, str(x.device), tuple(tuple(f.shape) for f in films))
     traces = _TRACES.setdefault(unet, {})
     if key not in traces:
-        t = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
         with warnings.catch_warnings():   # deprecated in favour of torch.compile, which compiles C++ at first use
             warnings.simplefilter("ignore", torch.jit.TracerWarning)
             warnings.simplefilter("ignore", DeprecationWarning)
-            traces[key] = torch.jit.trace(unet, (x, t, s), check_trace=False)
+            traces[key] = torch.jit.trace_module(unet, {"denoise": (x, films)}, check_trace=False).denoise
     return traces[key]
 
 
