@@ -806,18 +806,29 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# `train`: collect → depth → layout → motion → planner. Perception is trained once per suite, robot, preset and
-# task set (it never sees actions, so every planner variant and seed shares it) under runs/_perception/, and
-# copied into each run folder.
+# `train`: collect → depth → layout → motion → planner. Perception is trained once per suite, robot, preset, task
+# set and demonstration files (it never sees actions, so every planner variant and seed shares it) under
+# runs/_perception/, and copied into each run folder.
 
 CACHE_VERSION = 2   # 2: the instruction vector per episode; a cache of another version is rebuilt, not misread
 PERCEPTION_FIELDS = ("suite", "robot", "preset", "perception_demos", "depth_steps", "layout_steps", "motion_steps",
                      "perception_batch", "frame_stride", "motion_stride", "motion_size", "text_backend")
 
 
-def perception_dir(tc: TrainConfig, n_tasks: int) -> str:
-    """One folder per perception setting: what it was trained from and how (a hash of those fields)."""
-    key = json.dumps([getattr(tc, f) for f in PERCEPTION_FIELDS] + [n_tasks])
+def files_key(files: list[tuple[str, int]]) -> str:
+    """The episode files' names and sizes, hashed: re-collected demonstrations get new perception weights and SSI
+    caches instead of silently reusing those made from the old ones."""
+    names = [(os.path.basename(p), os.path.getsize(p)) for p, _ in files]
+    return hashlib.sha1(json.dumps(names).encode()).hexdigest()[:10]
+
+
+def perception_dir(tc: TrainConfig, tasks: list[int], data: str) -> str:
+    """One folder per perception setting: what it was trained from and how (a hash of those fields and files)."""
+    try:
+        files = demo_files(data, tc.suite, tasks, tc.perception_demos)
+    except ValueError:    # a planner of RGB only (dp) may run on fewer episodes than perception needs
+        files = []
+    key = json.dumps([getattr(tc, f) for f in PERCEPTION_FIELDS] + [len(tasks), files_key(files)])
     return os.path.join("runs", "_perception", f"{tc.suite}-{tc.robot}-{hashlib.sha1(key.encode()).hexdigest()[:10]}")
 
 
@@ -826,7 +837,7 @@ def held_out(tc: TrainConfig) -> int:
 
 
 def run_perception_stage(stage: str, tc: TrainConfig, cfgs: dict, data: str, tasks: list[int], device) -> None:
-    pdir = perception_dir(tc, len(tasks))
+    pdir = perception_dir(tc, tasks, data)
     path = os.path.join(pdir, f"{stage}.pt")
     if os.path.exists(path):
         print(f"{stage}: reusing {path}")
@@ -895,7 +906,7 @@ def cmd_train(a) -> int:
                 run_perception_stage(stage, tc, cfgs, data, tasks, device)
         if "planner" in stages and reads_ssi(cfgs["planner"]):
             for name in ("depth", "layout", "motion"):
-                src = os.path.join(perception_dir(tc, len(tasks)), f"{name}.pt")
+                src = os.path.join(perception_dir(tc, tasks, data), f"{name}.pt")
                 if not os.path.exists(src):
                     raise ValueError(f"{src} is missing: train it first with --stage {name}")
                 shutil.copyfile(src, os.path.join(run, f"{name}.pt.tmp"))
@@ -904,13 +915,14 @@ def cmd_train(a) -> int:
     if "planner" in stages:
         pcfg = cfgs["planner"]
         ssi_on = reads_ssi(pcfg)
-        cache_path = os.path.join(perception_dir(tc, len(tasks)),
+        files = demo_files(data, tc.suite, tasks, tc.demos)
+        cache_path = os.path.join(perception_dir(tc, tasks, data),
                                   f"ssi{CACHE_VERSION}-{sampling_of(tc.variant) if ssi_on else 'rgb'}"
-                                  f"-d{tc.demos}-s{tc.seed}-{pcfg.image_size}.pt")
+                                  f"-d{tc.demos}-s{tc.seed}-{pcfg.image_size}-{files_key(files)}.pt")
         if rank == 0 and not os.path.exists(cache_path):
             composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if ssi_on else None
-            atomic_save(build_ssi_cache(composer, demo_files(data, tc.suite, tasks, tc.demos), tc.suite, pcfg,
-                                        device, tc.seed, tc.text_backend), cache_path)
+            atomic_save(build_ssi_cache(composer, files, tc.suite, pcfg, device, tc.seed, tc.text_backend),
+                        cache_path)
         barrier()
         cache = load_file(cache_path, "SSI cache")
         log = RunLog(os.path.join(run, "log.jsonl"))

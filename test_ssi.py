@@ -1528,6 +1528,19 @@ def test_ssi_eval_seeds_never_overlap_demo_seeds():
     assert len(demo) == len(ev) == 30000 and not demo & ev
 
 
+
+def test_ssi_recollected_demonstrations_get_a_new_perception_folder(tmp_path):
+    tc, tasks = ssi.TrainConfig(suite="goal", perception_demos=2), [0, 1]
+    for k in tasks:
+        for i in range(3):
+            (tmp_path / f"{sim.SUITES['goal'][k].name}-{i}.pt").write_bytes(b"x" * 10)
+    first = ssi.perception_dir(tc, tasks, str(tmp_path))
+    assert ssi.perception_dir(tc, tasks, str(tmp_path)) == first
+    (tmp_path / f"{sim.SUITES['goal'][1].name}-2.pt").write_bytes(b"x" * 11)   # not one perception reads
+    assert ssi.perception_dir(tc, tasks, str(tmp_path)) == first
+    (tmp_path / f"{sim.SUITES['goal'][1].name}-1.pt").write_bytes(b"x" * 11)   # re-collected
+    assert ssi.perception_dir(tc, tasks, str(tmp_path)) != first
+
 @pytest.mark.parametrize("args, needle", [
     (["collect", "--suite", "nope"], "'nope'"),
     (["collect", "--episodes", "-3"], "'-3'"),
