@@ -621,6 +621,29 @@ def motion_figures(model, test: dict, tc: TrainConfig, device) -> dict:
     return out
 
 
+def sampling_figures(files: list[tuple[str, int]], tc: TrainConfig, n_query: int = 64, stride: int = 8,
+                     moving_px: float = 2.0) -> dict:
+    """Hybrid vs uniform query points (the paper's VAR ablation) on the task layout, per view: the share of points
+    whose exact track moves more than moving_px (at 128²) within H' = 16 steps. In agentview, a fixed camera, only
+    the arm and what it moves do; the eye-in-hand camera moves with the gripper."""
+    g = torch.Generator().manual_seed(tc.seed + 4)
+    moved = {}
+    for path, _ in files:
+        ep = load_labelled(path)
+        T, S = len(ep["labels"]["depth"]), ep["image_size"]
+        ts = torch.arange(0, T, stride)
+        lm = gt_layout(ep, ts)
+        pts = {m: motion.sample_points(lm.flatten(0, 1), n_query, m, generator=g).view(*lm.shape[:2], n_query, 2) * S
+               for m in ("hybrid", "uniform")}
+        for i, t0 in enumerate(ts.tolist()):
+            for v, cam in enumerate(ep["cameras"]):
+                tr, _ = sim.episode_tracks(ep, t0, v, torch.cat([pts["hybrid"][i, v], pts["uniform"][i, v]]), 16)
+                move = (tr - tr[:1]).norm(dim=-1).amax(0) > moving_px * S / 128
+                for m, part in (("hybrid", move[:n_query]), ("uniform", move[n_query:])):
+                    moved.setdefault(f"{cam}_{m}", []).append(part.float().mean())
+    return {f"moving_share_{k}": round(float(torch.stack(v).mean()), 4) for k, v in moved.items()}
+
+
 
 # ---------------------------------------------------------------------------------------------------------------
 # The SSI cache: perception runs once per demonstration frame, not once per planner epoch. Layout is cached as
@@ -856,6 +879,7 @@ def run_perception_stage(stage: str, tc: TrainConfig, cfgs: dict, data: str, tas
     else:
         train, test = track_windows(train_files, tc), track_windows(test_files, tc)
         model, figures = train_motion(tc, cfgs["motion"], train, test, device, log)
+        figures["sampling"] = sampling_figures(test_files, tc)
     figures["train_s"] = round(time.time() - t0, 1)
     print(f"{stage}: {json.dumps(figures)}")
     log.write(stage=stage, figures=figures)

@@ -1575,6 +1575,13 @@ def test_ssi_end_to_end_train_and_eval(_ssi_tiny_run):
     assert any(f.startswith("goal-ssi-0-") for f in os.listdir(_ssi_tiny_run / "results"))
 
 
+
+def test_ssi_hybrid_sampling_queries_more_moving_points(_ssi_tiny_run):
+    files = ssi.demo_files(str(_ssi_tiny_run / "data" / "goal_panda"), "goal", [0, 1], 3)
+    share = ssi.sampling_figures(files, ssi.TrainConfig(suite="goal"), stride=4)
+    # agentview is a fixed camera: a uniform point moves only if it lands on the arm or what it carries
+    assert share["moving_share_agentview_hybrid"] > 1.5 * share["moving_share_agentview_uniform"] + 0.02, share
+
 def test_ssi_resume_continues_where_it_stopped(_ssi_tiny_run):
     run = _ssi_tiny_run / "runs" / "tiny"
     before = ssi.load_file(str(run / "checkpoint.pt"))
