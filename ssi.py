@@ -427,6 +427,8 @@ def fit(stage: str, opt: torch.optim.Optimizer, steps: int, step_fn, log: RunLog
     bar, loss, avg = tqdm(range(steps), desc=stage), 0.0, None
     for i in bar:
         loss = step_fn(i)
+        if not math.isfinite(loss):   # a diverged module must not be saved and reused as if trained
+            raise ValueError(f"{stage} training diverged: loss {loss} at step {i}")
         sched.step()
         avg = loss if avg is None else 0.98 * avg + 0.02 * loss
         if i % 50 == 0 or i == steps - 1:
@@ -565,7 +567,10 @@ def track_windows(files: list[tuple[str, int]], tc: TrainConfig, n_query: int = 
         for i, t0 in enumerate(ts.tolist()):
             for v in range(V):
                 tr, vis = sim.episode_tracks(ep, t0, v, pts[i, v] * size, 16)
-                out["tracks"].append((tr / size).transpose(0, 1).half())     # (N, 16, 2) normalised
+                # a point passing near the eye-in-hand camera's plane projects thousands of widths away (1.2%
+                # of the goal suite's points; inf as half floats, and the ICMP loss diverged): it has left the
+                # frame either way, so the target is bounded to one frame beyond each border
+                out["tracks"].append((tr / size).clamp(-1, 2).transpose(0, 1).half())   # (N, 16, 2) normalised
                 out["vis"].append(vis.transpose(0, 1))
         out["frames"].append(F.interpolate(_float_frames(rgb[ts], "cpu").flatten(0, 1), size=(S, S), mode="bilinear",
                                            antialias=True).mul(255).round().to(torch.uint8))
@@ -638,10 +643,10 @@ def sampling_figures(files: list[tuple[str, int]], tc: TrainConfig, n_query: int
         for i, t0 in enumerate(ts.tolist()):
             for v, cam in enumerate(ep["cameras"]):
                 tr, _ = sim.episode_tracks(ep, t0, v, torch.cat([pts["hybrid"][i, v], pts["uniform"][i, v]]), 16)
-                move = (tr - tr[:1]).norm(dim=-1).amax(0) > moving_px * S / 128
-                for m, part in (("hybrid", move[:n_query]), ("uniform", move[n_query:])):
-                    moved.setdefault(f"{cam}_{m}", []).append(part.float().mean())
-    return {f"moving_share_{k}": round(float(torch.stack(v).mean()), 4) for k, v in moved.items()}
+                tr = motion.to_normalised(tr.transpose(0, 1), (S, S))                    # (2·n_query, 16, 2)
+                for m, part in (("hybrid", tr[:n_query]), ("uniform", tr[n_query:])):
+                    moved.setdefault(f"{cam}_{m}", []).append(motion.moving_share(part, (128, 128), moving_px))
+    return {f"moving_share_{k}": round(sum(v) / len(v), 4) for k, v in moved.items()}
 
 
 
@@ -817,6 +822,8 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
         obs, actions = planner_batch(cache, torch.randint(n, (max(1, tc.batch // world),), generator=g), pcfg, tc,
                                      g, device)
         loss = planner.train_step(net, ema, opt, sched, obs, actions)
+        if not math.isfinite(loss):   # the last checkpoint stays the last good one
+            raise ValueError(f"planner training diverged: loss {loss} at step {step}")
         avg = loss if avg is None else 0.98 * avg + 0.02 * loss
         if rank == 0 and (step % 50 == 0 or step == tc.steps - 1):
             log.write(stage="planner", step=step, loss=avg, lr=sched.get_last_lr()[0])

@@ -1582,6 +1582,28 @@ def test_ssi_hybrid_sampling_queries_more_moving_points(_ssi_tiny_run):
     # agentview is a fixed camera: a uniform point moves only if it lands on the arm or what it carries
     assert share["moving_share_agentview_hybrid"] > 1.5 * share["moving_share_agentview_uniform"] + 0.02, share
 
+
+def test_ssi_track_targets_stay_bounded_and_a_diverged_stage_stops(_ssi_tiny_run, tmp_path):
+    files = ssi.demo_files(str(_ssi_tiny_run / "data" / "goal_panda"), "goal", [0], 3)   # open the drawer
+    g = torch.Generator().manual_seed(0)
+    far = 0.0
+    for path, _ in files:   # the eye-in-hand camera passes close to the cabinet: some points project far away
+        ep = ssi.load_labelled(path)
+        for t0 in range(0, len(ep["labels"]["depth"]), 2):
+            tr, _ = sim.episode_tracks(ep, t0, 1, torch.rand(64, 2, generator=g) * ep["image_size"], 16)
+            far = max(far, float(tr.abs().max()) / ep["image_size"])
+    assert far > 3
+    w = ssi.track_windows(files, ssi.TrainConfig(suite="goal"))
+    assert bool(torch.isfinite(w["tracks"]).all()) and -1 <= float(w["tracks"].min()) <= float(w["tracks"].max()) <= 2
+    net = torch.nn.Linear(1, 1)
+    opt = torch.optim.SGD(net.parameters(), lr=0.1)
+
+    def step(i):
+        opt.step()
+        return float("nan") if i == 2 else 1.0
+    with pytest.raises(ValueError, match="motion training diverged: loss nan at step 2"):
+        ssi.fit("motion", opt, 5, step, ssi.RunLog(str(tmp_path / "log.jsonl")))
+
 def test_ssi_resume_continues_where_it_stopped(_ssi_tiny_run):
     run = _ssi_tiny_run / "runs" / "tiny"
     before = ssi.load_file(str(run / "checkpoint.pt"))
