@@ -18,6 +18,8 @@ Public API
     DAP(cfg): set_normalizer(actions, proprio, text), encode(obs) -> s_t, compute_loss(obs, actions) -> loss,
               predict_action(obs, num_steps=16, method="ddim", generator=None) -> (B, H, 7) in real units
     NoiseScheduler(num_train_steps=100): alphas_cumprod, add_noise(x0, noise, t), sample(eps_fn, x_T, num_steps, ...)
+    ConditionalUnet1D(action_dim, cond_dim, down_dims, kernel_size, step_embed_dim): forward(x, t, cond) -> eps;
+        films(t, cond) + denoise(x, films) split it for samplers (FiLM depends on t and the condition only)
     EMA(model), make_optimizer(model, total_steps) -> (AdamW, LambdaLR), train_step(model, ema, opt, sched, obs, actions)
     Policy(model, num_steps=16, method="ddim"): reset(), act(obs_step) -> (7,) action
     bench(cfg, batch=64, repeats=5) -> dict(params, train_samples_per_s, chunk_ms_ddim16, chunk_ms_ddpm100, threads)
