@@ -287,7 +287,7 @@ class ConditionalUnet1D(nn.Module):
         """Every residual block's FiLM input, (B, 2·C, 1) each, for steps t (B,) and condition (B, G). They depend
         on t and the condition only, so a sampler computes those of all its steps in one batch."""
         g = torch.cat([self.step_emb(t), cond], dim=-1)
-        blocks = [b for level in self.down for b in level[:2]] + list(self.mid) + [b for level in self.up for b in level[:2]]
+        blocks = [m for m in self.modules() if isinstance(m, _CondResBlock)]   # registered in denoise's order
         return tuple(b.film(g).unsqueeze(-1) for b in blocks)
 
     def denoise(self, x: torch.Tensor, films: tuple[torch.Tensor, ...]) -> torch.Tensor:

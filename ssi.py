@@ -936,8 +936,9 @@ def cmd_train(a) -> int:
             elif stage in ("depth", "layout", "motion"):
                 run_perception_stage(stage, tc, cfgs, data, tasks, device)
         if "planner" in stages and reads_ssi(cfgs["planner"]):
+            pdir = perception_dir(tc, tasks, data)
             for name in ("depth", "layout", "motion"):
-                src = os.path.join(perception_dir(tc, tasks, data), f"{name}.pt")
+                src = os.path.join(pdir, f"{name}.pt")
                 if not os.path.exists(src):
                     raise ValueError(f"{src} is missing: train it first with --stage {name}")
                 shutil.copyfile(src, os.path.join(run, f"{name}.pt.tmp"))
