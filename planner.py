@@ -23,6 +23,7 @@ Public API
     EMA(model), make_optimizer(model, total_steps) -> (AdamW, LambdaLR), train_step(model, ema, opt, sched, obs, actions)
     Policy(model, num_steps=16, method="ddim"): reset(), act(obs_step) -> (7,) action
     bench(cfg, batch=64, repeats=5) -> dict(params, train_samples_per_s, chunk_ms_ddim16, chunk_ms_ddpm100, threads)
+    traced(module, method, *inputs) -> module.<method> as a TorchScript trace, made once per input signature
 
 obs is a dict of float32 tensors; only the enabled modalities are needed:
     "rgb" (B, To, V, 3, H, W) in [0, 1]   "depth" (B, To, V, C, h, w)   "layout" (B, To, V, 1, h, w) in [0, 1]
@@ -211,24 +212,26 @@ class NoiseScheduler:
         if method not in ("ddpm", "ddim"):
             raise ValueError(f"method {method!r} must be one of 'ddpm', 'ddim'")
         k = self.num_train_steps // num_steps
-        acp = self.alphas_cumprod.to(x_T.device)
-        one = torch.ones((), device=x_T.device)
+        ts = self.timesteps(num_steps)
+        a_t = self.alphas_cumprod[ts]
+        a_prev = torch.stack([self.alphas_cumprod[t - k] if t - k >= 0 else torch.ones(()) for t in ts])
+        alpha_t = a_t / a_prev
+        beta_t = 1 - alpha_t
+        # each step's coefficients as Python floats (their float32 values): at batch 1 an op on a 0-d tensor costs as
+        # much as one on x, and a DDIM-16 chunk made 12 of them a step
+        coefs = [c.tolist() for c in ((1 - a_t).sqrt(), a_t.sqrt(), a_prev.sqrt(), (1 - a_prev).sqrt(),
+                                      a_prev.sqrt() * beta_t / (1 - a_t), alpha_t.sqrt() * (1 - a_prev) / (1 - a_t),
+                                      ((1 - a_prev) / (1 - a_t) * beta_t).clamp(min=1e-20).sqrt())]
         x = x_T
-        for t in self.timesteps(num_steps):
+        for t, sqrt_1m_at, sqrt_at, sqrt_ap, sqrt_1m_ap, mean_x0, mean_xt, std in zip(ts, *coefs):
             eps = eps_fn(x, torch.full((x.shape[0],), t, dtype=torch.long, device=x.device))
-            a_t = acp[t]
-            a_prev = acp[t - k] if t - k >= 0 else one
-            x0 = ((x - (1 - a_t).sqrt() * eps) / a_t.sqrt()).clamp(-1, 1)   # clip_sample
+            x0 = ((x - sqrt_1m_at * eps) / sqrt_at).clamp(-1, 1)   # clip_sample
             if method == "ddim":   # eta 0; the model's eps is used as given (use_clipped_model_output=False)
-                x = a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
+                x = sqrt_ap * x0 + sqrt_1m_ap * eps
             else:                  # posterior mean of q(x_{t-k} | x_t, x0), fixed_small variance
-                alpha_t = a_t / a_prev
-                beta_t = 1 - alpha_t
-                x = (a_prev.sqrt() * beta_t / (1 - a_t)) * x0 + (alpha_t.sqrt() * (1 - a_prev) / (1 - a_t)) * x
+                x = mean_x0 * x0 + mean_xt * x
                 if t > 0:
-                    var = ((1 - a_prev) / (1 - a_t) * beta_t).clamp(min=1e-20)
-                    noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
-                    x = x + var.sqrt() * noise
+                    x = x + std * torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
         return x
 
 
@@ -285,13 +288,15 @@ class ConditionalUnet1D(nn.Module):
             self.up.append(nn.ModuleList([_CondResBlock(2 * b, a, c, k), _CondResBlock(a, a, c, k),
                                           nn.Identity() if last else nn.ConvTranspose1d(a, a, 4, 2, 1)]))
         self.final = nn.Sequential(_conv_block(down_dims[0], down_dims[0], k), nn.Conv1d(down_dims[0], action_dim, 1))
+        # the residual blocks in registration order — denoise's — listed once, not registered twice (a plain list):
+        # walking modules() per chunk cost 0.5 ms of a 30 ms DDIM-16 plan
+        self.res_blocks = [m for m in self.modules() if isinstance(m, _CondResBlock)]
 
     def films(self, t: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Every residual block's FiLM input, (B, 2·C, 1) each, for steps t (B,) and condition (B, G). They depend
         on t and the condition only, so a sampler computes those of all its steps in one batch."""
         g = torch.cat([self.step_emb(t), cond], dim=-1)
-        blocks = [m for m in self.modules() if isinstance(m, _CondResBlock)]   # registered in denoise's order
-        return tuple(b.film(g).unsqueeze(-1) for b in blocks)
+        return tuple(b.film(g).unsqueeze(-1) for b in self.res_blocks)
 
     def denoise(self, x: torch.Tensor, films: tuple[torch.Tensor, ...]) -> torch.Tensor:
         """(B, H, A) noisy chunk and films(t, cond) -> predicted noise (B, H, A)."""
@@ -529,7 +534,8 @@ class DAP(nn.Module):
     def predict_action(self, obs: dict, num_steps: int = 16, method: str = "ddim",
                        generator: torch.Generator | None = None) -> torch.Tensor:
         """Sample a chunk (B, H, action_dim) in real units."""
-        s = self.encode(obs)
+        self.check_obs(obs)
+        s = traced(self, "encode", obs)(obs)
         c = self.cfg
         x_T = torch.randn((s.shape[0], c.horizon, c.action_dim), generator=generator, device=s.device)
         # the FiLM inputs of all sampling steps in one batch, then per step only the convolutions run: one chunk
@@ -538,7 +544,7 @@ class DAP(nn.Module):
         B = s.shape[0]
         films = self.unet.films(torch.tensor(steps, device=s.device).repeat_interleave(B), s.repeat(len(steps), 1))
         film_of = {t: tuple(f[i * B:(i + 1) * B] for f in films) for i, t in enumerate(steps)}
-        denoise = _traced(self.unet, x_T, film_of[steps[0]])
+        denoise = traced(self.unet, "denoise", x_T, film_of[steps[0]])
         x0 = self.scheduler.sample(lambda x, t: denoise(x, film_of[int(t[0])]), x_T, num_steps, method, generator)
         return self.unnormalize_actions(x0)
 
@@ -560,21 +566,30 @@ class DAP(nn.Module):
         return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
 
-_TRACES = weakref.WeakKeyDictionary()   # U-Net -> {input signature: its TorchScript trace of denoise}
+_TRACES = weakref.WeakKeyDictionary()   # module -> {(method, input signature): its TorchScript trace}
 
 
-def _traced(unet: "ConditionalUnet1D", x: torch.Tensor, films: tuple[torch.Tensor, ...]):
-    """unet.denoise traced once per input signature, for sampling: a chunk calls it num_steps times at batch 1,
-    where Python's per-module overhead dominates; the trace halved one call here (6.3 → 3.3 ms, 1 thread). The
-    trace shares the module's parameters, so later weight updates (training, EMA, load_state_dict) reach it."""
-    key = (tuple(x.shape), x.dtype, str(x.device), tuple(tuple(f.shape) for f in films))
-    traces = _TRACES.setdefault(unet, {})
+def traced(module: nn.Module, method: str, *inputs):
+    """module.<method> traced once per input signature, for inference at batch 1, where Python's per-module
+    overhead dominates: here a denoise call 6.3 → 3.3 ms and the fusion 4.4 → 3.2 ms (ssi.py traces the perception
+    modules with it too). The trace shares the module's parameters and buffers, so later in-place updates
+    (training, EMA, load_state_dict, set_normalizer) reach it. It runs no Python: check the inputs first."""
+    key = (method, _signature(inputs))
+    traces = _TRACES.setdefault(module, {})
     if key not in traces:
         with warnings.catch_warnings():   # deprecated in favour of torch.compile, which compiles C++ at first use
             warnings.simplefilter("ignore", torch.jit.TracerWarning)
             warnings.simplefilter("ignore", DeprecationWarning)
-            traces[key] = torch.jit.trace_module(unet, {"denoise": (x, films)}, check_trace=False).denoise
+            traces[key] = getattr(torch.jit.trace_module(module, {method: inputs}, check_trace=False), method)
     return traces[key]
+
+
+def _signature(x):
+    if isinstance(x, torch.Tensor):
+        return tuple(x.shape), x.dtype, str(x.device)
+    if isinstance(x, dict):
+        return tuple((k, _signature(v)) for k, v in x.items())
+    return tuple(_signature(v) for v in x)
 
 
 def _norm(v):
@@ -649,7 +664,8 @@ class Policy:
     def act(self, obs_step) -> torch.Tensor:
         """obs_step: one env step's modalities without (B, To) dims, e.g. "rgb" (V, 3, H, W) — or a function
         returning them, called only if a plan reads that step: costly perception then runs for the To frames of
-        each plan, not for every control step. Returns (action_dim,)."""
+        each plan, not for every control step, and each as its step arrives, so a plan waits for the perception
+        of its newest frame only. Returns (action_dim,)."""
         if not callable(obs_step):
             self.model.check_obs(obs_step, batched=False)
         if not self.history:
@@ -662,7 +678,10 @@ class Policy:
             pred = self.model.predict_action(obs, self.num_steps, self.method, self.generator)[0]
             To, n = self.model.cfg.n_obs_steps, self.model.cfg.n_action_steps
             self.queue.extend(pred[To - 1: To - 1 + n])
-        return self.queue.popleft()
+        action = self.queue.popleft()
+        if len(self.queue) <= self.model.cfg.n_obs_steps - 2:   # the next plan reads this step
+            self._resolve(len(self.history) - 1)
+        return action
 
     def _resolve(self, i: int) -> dict:
         h = self.history[i]

@@ -357,21 +357,25 @@ class PerceptionComposer:
         B, V, _, H, W = frames.shape
         dev = frames.device
         flat = frames.flatten(0, 1)
-        feats, _ = self.depth_net(frames)
+        # the three networks traced (planner.traced, sharing their weights): at one frame of two views Python's
+        # per-module overhead was a quarter of perception, 22 → 17 ms here
+        feats, _ = planner.traced(self.depth_net, "forward", frames)(frames)
         P = max(len(p) for p in phrases)
         rows = [tuple(p) + (p[-1],) * (P - len(p)) for p in phrases]   # pad by repeating: boxes are max-merged
         tok, msk = self.text(tuple(s for r in rows for s in r))
         tok = tok.view(B, P, *tok.shape[1:]).to(dev).repeat_interleave(V, 0)
         msk = msk.view(B, P, -1).to(dev).repeat_interleave(V, 0)
-        boxes, scores = self.localiser.detect(flat, tok, msk, max_boxes=self.k)     # (B·V, P, K, 4), (B·V, P, K)
+        raw = planner.traced(self.localiser, "forward", flat, tok, msk)(flat, tok, msk)   # (B·V·P, 5, h, w)
+        boxes, scores = self.localiser.decode(raw, H, W, self.k)                       # (B·V·P, K, 4), (B·V·P, K)
         boxes, scores = boxes.reshape(B, V, P * self.k, 4), scores.reshape(B, V, P * self.k)
         lmap = layout.layout_map(boxes, scores, H, W)
         out = {"depth": feats, "boxes": boxes, "scores": scores, "layout": lmap}
         if need_tracks:
             pts = motion.sample_points(lmap.flatten(0, 1), self.n_points, self.sampling, generator=generator)
             itok, imsk = self.text(tuple(instructions))
-            tr = self.tracker.predict(flat, itok.to(dev).repeat_interleave(V, 0), imsk.to(dev).repeat_interleave(V, 0),
-                                      lmap.flatten(0, 1), pts)
+            args = (flat, itok.to(dev).repeat_interleave(V, 0), imsk.to(dev).repeat_interleave(V, 0),
+                    lmap.flatten(0, 1), pts)
+            tr = planner.traced(self.tracker, "predict", *args)(*args)
             out["tracks"] = tr.reshape(B, V, *tr.shape[1:])
         return out
 
@@ -1263,7 +1267,7 @@ def cmd_bench(a) -> int:
               f"phrase); motion {out['motion_ms']:.2f} ms for 2 views × 64 points")
     if every:
         out["ssi_chunk_ms"] = chunk_ms(cfgs, a.threads)
-        print(f"one action chunk end to end (perception of 2 views for the To=2 frames + DDIM-16): "
+        print(f"one plan end to end (perception of the newest frame, 2 views, + DDIM-16): "
               f"{out['ssi_chunk_ms']:.1f} ms")
     print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in out.items()}))
     return 0
@@ -1271,7 +1275,8 @@ def cmd_bench(a) -> int:
 
 @torch.no_grad()
 def chunk_ms(cfgs: dict, threads: int, repeats: int = 20) -> float:
-    """What a rollout pays per plan: perceive() on the To frames the plan reads, then one DDIM-16 sample."""
+    """What a plan waits for in a rollout: perceive() on its newest frame (planner.Policy perceives the older
+    frames it reads as they arrive), then one DDIM-16 sample."""
     torch.set_num_threads(threads)
     tc = TrainConfig()
     composer = PerceptionComposer(depth.DepthNet(cfgs["depth"]), layout.Localiser(cfgs["layout"]),
@@ -1281,10 +1286,11 @@ def chunk_ms(cfgs: dict, threads: int, repeats: int = 20) -> float:
            "proprio": torch.zeros(sim.PROPRIO_DIM), "instruction": sim.SUITES[tc.suite][0].instruction}
     phrases = task_phrases(tc.suite, 0)
     g = torch.Generator().manual_seed(0)
+    older = [perceive(composer, obs, phrases, model.cfg, g, "cpu")[0]] * (model.cfg.n_obs_steps - 1)
     times = []
     for _ in range(repeats + 2):
         t0 = time.perf_counter()
-        steps = [perceive(composer, obs, phrases, model.cfg, g, "cpu")[0] for _ in range(model.cfg.n_obs_steps)]
+        steps = older + [perceive(composer, obs, phrases, model.cfg, g, "cpu")[0]]
         model.predict_action({k: torch.stack([s[k] for s in steps])[None] for k in steps[0]}, tc.ddim_steps, "ddim")
         times.append(1000 * (time.perf_counter() - t0))
     return sorted(times[2:])[len(times[2:]) // 2]

@@ -1317,10 +1317,11 @@ def test_planner_traced_sampling_matches_the_module_after_weight_updates():
         with torch.no_grad():
             x0 = model.scheduler.sample(lambda x, t: model.unet(x, t, s), x_T, 8, "ddim")
         return model.unnormalize_actions(x0)
-    for _ in range(2):   # the second pass runs the trace made by the first, after a weight change
+    for _ in range(2):   # the second pass runs the traces made by the first, after new weights and normalisers
         got = model.predict_action(obs, 8, "ddim", torch.Generator().manual_seed(5))
         assert torch.allclose(got, eager(), atol=1e-5)
         model.load_state_dict(other.state_dict())
+        model.set_normalizer(torch.rand(10, 7) * 3, obs["proprio"].flatten(0, 1) * 5, obs["text"].flatten(0, 1) + 1)
 
 
 def test_planner_bad_shapes_raise_clear_errors():
@@ -1454,7 +1455,7 @@ def test_planner_policy_history_and_queue():
         pol.act({"rgb": torch.rand(1, 2, 3, 8, 8), "proprio": torch.rand(5)})
 
 
-def test_planner_policy_resolves_lazy_steps_only_when_planning():
+def test_planner_policy_resolves_lazy_steps_only_for_plans():
     cfg = _planner_small(**planner.VARIANTS["dp"], n_action_steps=8, text_dim=0)
     spy = _PlannerSpy(cfg)
     pol = planner.Policy(spy, num_steps=4)
@@ -1465,8 +1466,12 @@ def test_planner_policy_resolves_lazy_steps_only_when_planning():
             calls.append(i)
             return {"rgb": torch.full((2, 3, 8, 8), float(i)), "proprio": torch.full((5,), float(i))}
         return f
-    out = [pol.act(lazy(i)) for i in range(17)]
+    out, resolved_by = [], []
+    for i in range(17):
+        out.append(pol.act(lazy(i)))
+        resolved_by.append(list(calls))
     assert calls == [0, 7, 8, 15, 16]            # plans at steps 0, 8, 16 read steps (0, 0), (7, 8), (15, 16)
+    assert resolved_by[7] == [0, 7] and resolved_by[6] == [0]    # step 7 perceived as it arrives, not at the plan
     assert spy.seen[1]["rgb"][0, 0].eq(7).all() and spy.seen[1]["rgb"][0, 1].eq(8).all()
     assert [a[0].item() for a in out[8:16]] == [200 + 1 + j for j in range(8)]
 
@@ -1508,6 +1513,35 @@ def _ssi_tiny_run(tmp_path_factory):
     r = _cli(["train", *TINY, "--steps", "20", "--out", "runs/tiny"], cwd)
     assert r.returncode == 0, r.stderr[-3000:]
     return cwd
+
+
+def test_ssi_composer_runs_traced_modules_that_match_them_and_follow_new_weights():
+    torch.manual_seed(0)
+    cfgs = ssi.module_configs(ssi.TrainConfig())
+    nets = depth.DepthNet(cfgs["depth"]), layout.Localiser(cfgs["layout"]), motion.TrackTransformer(cfgs["motion"])
+    composer = ssi.PerceptionComposer(*nets, n_points=8, boxes_per_phrase=3)
+    frames = torch.rand(2, 2, 3, 128, 128)
+    phrases = [["red cube", "bowl"], ["plate"]]
+    instructions = ["put the red cube in the bowl", "push the plate"]
+
+    def eager():
+        tok, msk = ssi.text_features([p for r in (("red cube", "bowl"), ("plate", "plate")) for p in r])
+        boxes, scores = nets[1].detect(frames.flatten(0, 1), tok.view(2, 2, *tok.shape[1:]).repeat_interleave(2, 0),
+                                       msk.view(2, 2, -1).repeat_interleave(2, 0), max_boxes=3)
+        itok, imsk = ssi.text_features(instructions)
+        lmap = layout.layout_map(boxes.reshape(2, 2, 6, 4), scores.reshape(2, 2, 6), 128, 128)
+        pts = motion.sample_points(lmap.flatten(0, 1), 8, "hybrid", generator=torch.Generator().manual_seed(1))
+        tracks = nets[2].predict(frames.flatten(0, 1), itok.repeat_interleave(2, 0), imsk.repeat_interleave(2, 0),
+                                 lmap.flatten(0, 1), pts)
+        return nets[0](frames)[0], boxes.reshape(2, 2, 6, 4), lmap, tracks.reshape(2, 2, 8, -1, 2)
+    for _ in range(2):   # the second pass runs the first pass's traces, after new weights
+        out = composer(frames, instructions, phrases, generator=torch.Generator().manual_seed(1))
+        want = eager()
+        for got, ref in zip((out["depth"], out["boxes"], out["layout"], out["tracks"]), want):
+            assert got.shape == ref.shape and torch.allclose(got, ref, atol=1e-5)
+        for net in nets:
+            net.load_state_dict({k: v + 0.01 * torch.randn_like(v) if v.is_floating_point() else v
+                                 for k, v in net.state_dict().items()})
 
 
 def test_ssi_text_features_deterministic_and_word_sensitive():
