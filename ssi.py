@@ -1100,6 +1100,7 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     mean = sum(per_task.values()) / len(per_task)
     return {"suite": tc.suite, "robot": tc.robot, "variant": tc.variant, "seed": tc.seed, "eval_seed": seed,
             "demos": tc.demos, "steps": tc.steps, "preset": tc.preset, "sampler": sampler, "episodes": episodes,
+            "unet": "-".join(map(str, cfgs["planner"].down_dims)),
             "tasks": per_task,
             "mean": mean, "wall_s": round(time.time() - t0, 1), "control_steps": total_steps, "run": run,
             "commit": git_commit(), "train_commit": _run_commit(run),
@@ -1133,16 +1134,30 @@ def cmd_eval(a) -> int:
 # ---------------------------------------------------------------------------------------------------------------
 # Results: one JSON per (suite, variant, training seed, setting, commit) under results/; tables are built from these
 # files only, so the protocol can be completed over several sittings and every cell says how many seeds it holds.
-# The setting (demos, planner steps, preset, robot, sampler) keys both the file name and the table row: budgets never
-# mix.
+# The setting (demos, planner steps, preset, robot, sampler, U-Net) keys both the file name and the table row:
+# budgets and architectures never mix.
 
-RESULT_SETTING = ("demos", "steps", "preset", "robot", "sampler")
+RESULT_SETTING = ("demos", "steps", "preset", "robot", "sampler", "unet")
+
+
+def preset_unet(preset: str) -> str:
+    """The planner U-Net's channels in a preset, as results record it: '32-64'."""
+    cfg = planner.PlannerConfig.paper() if preset == "paper" else planner.PlannerConfig.cpu()
+    return "-".join(map(str, cfg.down_dims))
 
 
 def result_setting(result: dict) -> dict:
-    """The result's setting, TrainConfig's defaults for the fields it lacks."""
+    """The result's setting, TrainConfig's defaults (and its preset's U-Net) for the fields it lacks."""
     tc = TrainConfig()
-    return {k: result.get(k, getattr(tc, k)) for k in RESULT_SETTING}
+    st = {k: result.get(k, getattr(tc, k)) for k in RESULT_SETTING if k != "unet"}
+    return {**st, "unet": result.get("unet", preset_unet(st["preset"]))}
+
+
+def setting_tags(result: dict) -> list[str]:
+    """What sets a result apart from the defaults, e.g. ['10000 steps', '32-64-128 unet']."""
+    st, default = result_setting(result), result_setting({})
+    default["unet"] = preset_unet(st["preset"])
+    return [f"{v} {k}" for k, v in st.items() if v != default[k]]
 
 
 def sampler_tag(sampler: str) -> str:
@@ -1152,8 +1167,9 @@ def sampler_tag(sampler: str) -> str:
 
 def result_path(result: dict, folder: str = "results") -> str:
     st = result_setting(result)
+    unet = "" if st["unet"] == preset_unet(st["preset"]) else f"-u{st['unet']}"
     return os.path.join(folder, f"{result['suite']}-{result['variant']}-{result['seed']}-d{st['demos']}-s{st['steps']}-"
-                                f"{st['preset']}-{st['robot']}{sampler_tag(st['sampler'])}-"
+                                f"{st['preset']}-{st['robot']}{unet}{sampler_tag(st['sampler'])}-"
                                 f"{result.get('train_commit', result['commit'])}.json")
 
 
@@ -1167,7 +1183,6 @@ def results_table(folder: str = "results") -> str:
     """Mean ± sd over training seeds per (variant, setting) row and suite. A setting other than the defaults gets
     its own row; a seed evaluated twice counts once (its newest result, by the time it records: a fresh clone gives
     every file the same mtime)."""
-    default = result_setting({})
     by_seed: dict[tuple[str, str], dict[int, float]] = {}
     files = [f for f in os.listdir(folder) if f.endswith(".json")] if os.path.isdir(folder) else []
     results = []
@@ -1175,7 +1190,7 @@ def results_table(folder: str = "results") -> str:
         with open(os.path.join(folder, f)) as fh:
             results.append((json.load(fh), os.path.getmtime(os.path.join(folder, f)), f))
     for r, _, _ in sorted(results, key=lambda x: (x[0].get("finished", ""), x[1], x[2])):
-        setting = [f"{v} {k}" for k, v in result_setting(r).items() if v != default[k]]
+        setting = setting_tags(r)
         row = r["variant"] + (f" ({', '.join(setting)})" if setting else "")
         by_seed.setdefault((row, r["suite"]), {})[r.get("seed", 0)] = 100 * r["mean"]
     rows = {k: list(v.values()) for k, v in by_seed.items()}

@@ -1688,9 +1688,15 @@ def test_ssi_results_table_marks_missing_cells(tmp_path):
     ssi.write_result({"suite": "goal", "variant": "ssi", "seed": 0, "commit": "def", "mean": 0.9}, str(tmp_path))
     ssi.write_result({"suite": "goal", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.1, "steps": 100},
                      str(tmp_path))
+    unet = ssi.preset_unet("cpu")
+    old = ssi.write_result({"suite": "goal", "variant": "ssi", "seed": 1, "commit": "abc", "mean": 0.4,
+                            "unet": unet + "-128"}, str(tmp_path))
+    ssi.write_result({"suite": "goal", "variant": "ssi", "seed": 2, "commit": "abc", "mean": 0.8, "unet": unet},
+                     str(tmp_path))
     table = ssi.results_table(str(tmp_path))
-    assert "| ssi | 70.0 (n=1) | 85.0 ± 7.1 (n=2) |" in table               # seed 0 re-evaluated: counted once
+    assert "| ssi | 70.0 (n=1) | 83.3 ± 5.8 (n=3) |" in table               # seed 0 re-evaluated: counted once
     assert "| ssi (100 steps) | — | 10.0 (n=1) |" in table                 # another budget: its own row
+    assert f"| ssi ({unet}-128 unet) | — | 40.0 (n=1) |" in table and f"-u{unet}-128-" in old   # another U-Net too
     assert "| dp | — | 50.0 (n=1) |" in table
     # re-evaluations on a fresh clone (every file the same mtime): the newest recorded time wins, not the name
     for commit, finished, mean in (("zz9", "2026-01-02T00:00:00Z", 0.3), ("aa1", "2026-01-03T00:00:00Z", 0.2)):
