@@ -236,7 +236,6 @@ def cmd_collect(a) -> int:
 
 
 
-
 # ---------------------------------------------------------------------------------------------------------------
 # The run's configuration. config.json holds this plus every module's config, the variant and the git commit.
 
