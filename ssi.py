@@ -927,6 +927,8 @@ def cmd_train(a) -> int:
     tasks = task_indices(tc.suite, tc.tasks)
     data = os.path.join(a.data, f"{tc.suite}_{tc.robot}")
     stages = ["collect", "depth", "layout", "motion", "planner"] if a.stage == "all" else [a.stage]
+    if a.stage == "all" and not reads_ssi(cfgs["planner"]):
+        stages = ["collect", "planner"]   # the dp baseline reads RGB + proprio: no perception to train for it
     t_start = time.time()
     if rank == 0:
         os.makedirs(run, exist_ok=True)
