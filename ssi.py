@@ -1101,7 +1101,7 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     mean = sum(per_task.values()) / len(per_task)
     return {"suite": tc.suite, "robot": tc.robot, "variant": tc.variant, "seed": tc.seed, "eval_seed": seed,
             "demos": tc.demos, "steps": tc.steps, "preset": tc.preset, "sampler": sampler, "episodes": episodes,
-            "unet": "-".join(map(str, cfgs["planner"].down_dims)),
+            "unet": unet_name(cfgs["planner"]),
             "tasks": per_task,
             "mean": mean, "wall_s": round(time.time() - t0, 1), "control_steps": total_steps, "run": run,
             "commit": git_commit(), "train_commit": _run_commit(run),
@@ -1141,10 +1141,13 @@ def cmd_eval(a) -> int:
 RESULT_SETTING = ("demos", "steps", "preset", "robot", "sampler", "unet")
 
 
+def unet_name(pcfg) -> str:
+    """The planner U-Net's channels, as results record them: '32-64'."""
+    return "-".join(map(str, pcfg.down_dims))
+
+
 def preset_unet(preset: str) -> str:
-    """The planner U-Net's channels in a preset, as results record it: '32-64'."""
-    cfg = planner.PlannerConfig.paper() if preset == "paper" else planner.PlannerConfig.cpu()
-    return "-".join(map(str, cfg.down_dims))
+    return unet_name(planner.PlannerConfig.paper() if preset == "paper" else planner.PlannerConfig.cpu())
 
 
 def result_setting(result: dict) -> dict:
