@@ -117,10 +117,10 @@ class PlannerConfig:
             layers=2, heads=4, mlp_ratio=2,  # transformer 761 → 394 ms (3 → 2 layers, 65 → 49 tokens)
             width=64,                        # whole ssi step 89 → 137 samples/s (1 thread): steps, not width, are
                                              # what a 10-demo planner lacks on this CPU
-            down_dims=(32, 64),              # two levels (16 → 8 steps): at batch 1 sampling pays per op, not per
-                                             # FLOP — a conv at 4 steps cost as much as one at 16 — so the third
-                                             # level (32-64-128) was 45% of a DDIM-16 chunk: 56 → 30 ms, 1 thread;
-                                             # training 126 → 147 samples/s (quiet, 1 thread)
+            down_dims=(32, 64, 128),         # three levels (16 → 8 → 4 steps), as Diffusion Policy. Two (32, 64)
+                                             # sampled a DDIM-16 chunk in 29 ms instead of 48 (at batch 1 a conv
+                                             # at 4 steps costs as much as one at 16) but cut spatial dp from
+                                             # 38.5% to 12.0% at 10,000 steps: success first
             step_embed_dim=64,
             warmup=100,                      # short runs (a few thousand steps) cannot spend 500 on warm-up
         ), overrides)
