@@ -920,6 +920,8 @@ def cmd_train(a) -> int:
         if a.perception_steps:
             tc.depth_steps = tc.layout_steps = tc.motion_steps = a.perception_steps
         cfgs = module_configs(tc)
+        if a.unet:   # stored in config.json with the rest of the planner's config, so eval and --resume rebuild it
+            cfgs["planner"] = planner.PlannerConfig(**{**asdict(cfgs["planner"]), "down_dims": a.unet})
     device = torch.device(a.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda: no CUDA device is available here; valid: cpu")
@@ -1233,7 +1235,8 @@ def cmd_protocol(a) -> int:
     for variant in a.variants:
         for seed in a.seeds:
             cell = {"suite": a.suite, "variant": variant, "seed": seed, "demos": a.demos,
-                    "steps": a.steps or TrainConfig().steps, "preset": a.preset, "robot": a.robot, "commit": commit}
+                    "steps": a.steps or TrainConfig().steps, "preset": a.preset, "robot": a.robot, "commit": commit,
+                    "unet": "-".join(map(str, a.unet)) if a.unet else preset_unet(a.preset)}
             if os.path.exists(result_path(cell)):
                 print(f"{a.suite} {variant} seed {seed}: measured already")
                 continue
@@ -1242,6 +1245,7 @@ def cmd_protocol(a) -> int:
                     "--demos", str(a.demos), "--preset", a.preset, "--device", a.device, "--out", run]
             args += ["--steps", str(a.steps)] if a.steps else []
             args += ["--tasks", str(a.tasks)] if a.tasks else []
+            args += ["--unet", "-".join(map(str, a.unet))] if a.unet else []
             if os.path.exists(os.path.join(run, "config.json")):
                 args = ["train", "--out", run, "--resume", "--device", a.device]
                 args += ["--steps", str(a.steps)] if a.steps else []
@@ -1347,6 +1351,16 @@ def _positive(s: str) -> int:
     return v
 
 
+def _unet(s: str) -> tuple[int, ...]:
+    try:
+        dims = tuple(int(d) for d in s.split("-"))
+    except ValueError:
+        dims = ()
+    if not dims or min(dims) <= 0:
+        raise argparse.ArgumentTypeError(f"{s!r} is not a U-Net's channels per level, e.g. 32-64-128")
+    return dims
+
+
 def _sampler(s: str) -> str:
     try:
         parse_sampler(s)
@@ -1395,6 +1409,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", default=None, help="run folder (default runs/<suite>-<variant>-<seed>)")
     q.add_argument("--data", default="data", help="where demonstrations are kept")
     q.add_argument("--batch", type=_positive, default=None, help="planner batch size (default 64)")
+    q.add_argument("--unet", type=_unet, default=None, help="planner U-Net channels per level, e.g. 64-128-256 "
+                                                              "(default: the preset's)")
     q.add_argument("--perception-demos", type=_positive, default=None,
                    help=f"labelled videos per task for depth/layout/motion (default {TrainConfig.perception_demos})")
     q.add_argument("--perception-steps", type=_positive, default=None,
@@ -1420,6 +1436,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--episodes", type=_positive, default=20)
     q.add_argument("--tasks", type=_positive, default=None)
     q.add_argument("--preset", default="cpu", choices=PRESETS)
+    q.add_argument("--unet", type=_unet, default=None, help="planner U-Net channels per level (default: the preset's)")
     q.add_argument("--device", default="cpu")
 
     q = sub.add_parser("table", help="the results table from results/*.json")

@@ -1582,6 +1582,8 @@ def test_ssi_recollected_demonstrations_get_a_new_perception_folder(tmp_path):
     (["collect", "--robot", "r2d2"], "'r2d2'"),
     (["eval", "--run", "runs/missing"], "runs/missing"),
     (["eval", "--run", "runs/missing", "--sampler", "euler9"], "'euler9'"),
+    (["train", "--unet", "64-x"], "'64-x'"),
+    (["train", "--unet", "60-120"], "(60, 120)"),
 ])
 def test_ssi_cli_bad_input_is_one_line_exit_2(args, needle, tmp_path):
     r = _cli(args, tmp_path, timeout=120)
@@ -1648,6 +1650,18 @@ def test_ssi_resume_continues_where_it_stopped(_ssi_tiny_run):
     assert after["step"] == 30 and after["ema_updates"] == before["ema_updates"] + 10
     steps = [row["step"] for row in ssi.RunLog(str(run / "log.jsonl")).rows() if row.get("stage") == "planner"]
     assert steps == [0, 19, 29]              # logged every 50 steps and at the end; nothing was redone
+
+
+def test_ssi_train_unet_flag_is_stored_with_the_run_and_rebuilt(_ssi_tiny_run):
+    r = _cli(["train", *TINY, "--variant", "dp", "--steps", "5", "--unet", "16-32", "--out", "runs/tiny-u"],
+             _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    run = str(_ssi_tiny_run / "runs" / "tiny-u")
+    _, cfgs = ssi.load_config(run)
+    assert cfgs["planner"].down_dims == (16, 32)
+    model = planner.DAP(cfgs["planner"])
+    model.load_state_dict(ssi.load_file(os.path.join(run, "planner.pt")))   # as eval loads it
+    assert len(model.unet.down) == 2 and ssi.unet_name(model.cfg) == "16-32" != ssi.preset_unet("cpu")
 
 
 def test_ssi_existing_run_without_resume_is_refused(_ssi_tiny_run):
