@@ -33,6 +33,7 @@ Public API
     env = make_env(suite, task, robot="panda", image_size=128, seed=0, render=True, cameras=None, max_steps=None)
     obs, info = env.reset(seed=None);  obs, reward, terminated, truncated, info = env.step(action)
     env.expert_action() -> (7,) float32;  env.success() -> bool;  env.proprio() -> (17,) float32
+    env.object_positions() -> scene object key -> world xyz (3,) float64
     env.model / env.data / env.renderer (None without rendering) / env.cameras;  env.label_groups() -> [(phrase, ids)]
     record_episode(env, seed, labels=False) -> dict (contracts.md format);  decode_rgb(ep) -> (T, V, H, W, 3) uint8
     expert_stats(suite, robot, seeds, max_steps) -> task -> {success, mean_steps, max_steps};  expert_success(...)
@@ -838,6 +839,10 @@ class Env:
             else:
                 groups.append((o.phrase, ids([o.key])))
         return groups + [("gripper", ids(GRIPPER_BODIES))]
+
+    def object_positions(self) -> dict:
+        """Scene object key (as Task.plan and Task.goals name them) -> its body's world position (3,) float64."""
+        return {o.key: self._pos(o.key) for o in self.task.scene}
 
     # ---------------------------------------------------------------- success predicates
     def _pos(self, key: str) -> torch.Tensor:

@@ -1045,10 +1045,42 @@ def parse_sampler(text: str) -> tuple[str, int]:
     return m.group(1), int(m.group(2))
 
 
+class Outcome:
+    """What one rollout did, to tell failures apart: which scene objects it lifted, and how far (xy) the tool was
+    from the task's object when the gripper was first told to close. Spatial rollouts of the 10,000-step planners
+    failed mostly by closing 2–6 cm off the right cube, not by taking the other one (README, Results)."""
+
+    LIFT = 0.03         # m an object's centre must rise above its start to count as lifted
+    CLOSE = 0.5         # a gripper command above this closes (the expert closes with +1)
+    KINDS = ("success", "lifted its object", "lifted another object", "lifted nothing", "no pick to check")
+
+    def __init__(self, env):
+        self.target = next((op[1] for op in env.task.plan if op[0] == "pick"), None)   # None: a task without a pick
+        self.z0 = {k: float(p[2]) for k, p in env.object_positions().items()}
+        self.lifted, self.grasp_xy_cm = set(), None
+
+    def observe(self, env, action: torch.Tensor) -> None:
+        """Call with each action before env.step(action)."""
+        pos = env.object_positions()
+        self.lifted |= {k for k, p in pos.items() if float(p[2]) > self.z0[k] + self.LIFT}
+        if self.target and self.grasp_xy_cm is None and float(action[6]) > self.CLOSE:
+            self.grasp_xy_cm = 100 * float((env.proprio()[:2].double() - pos[self.target][:2]).norm())
+
+    def kind(self, success: bool) -> str:
+        if success:
+            return "success"
+        if self.target is None:
+            return "no pick to check"
+        if self.target in self.lifted:
+            return "lifted its object"
+        return "lifted another object" if self.lifted else "lifted nothing"
+
+
 def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig, seed: int, device,
-            video: str | None = None, sampler: str = "ddim16") -> tuple[bool, int]:
-    """One episode; returns (success, control steps)."""
+            video: str | None = None, sampler: str = "ddim16") -> tuple[bool, int, Outcome]:
+    """One episode; returns (success, control steps, what it did)."""
     obs, info = env.reset(seed=seed)
+    outcome = Outcome(env)
     g = torch.Generator().manual_seed(seed)
     method, n_steps = parse_sampler(sampler)
     policy = planner.Policy(model, num_steps=n_steps, method=method,
@@ -1063,13 +1095,14 @@ def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig
             action = policy.act(step)
         else:
             action = policy.act(lambda o=obs: perceive(composer, o, phrases, pcfg, g, device, tc.text_backend)[0])
+        outcome.observe(env, action.cpu())
         obs, _, terminated, truncated, info = env.step(action.cpu())
         steps += 1
         if terminated or truncated:
             break
     if video:
         write_video(frames, video)
-    return bool(info["success"]), steps
+    return bool(info["success"]), steps, outcome
 
 
 def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sampler: str | None = None) -> dict:
@@ -1082,29 +1115,34 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     model.load_state_dict(load_file(os.path.join(run, "planner.pt"), "planner weights"))
     model.to(device).eval()
     tasks = task_indices(tc.suite, tc.tasks)
-    per_task, t0, total_steps = {}, time.time(), 0
+    per_task, outcomes, grasp_cm, t0, total_steps = {}, {}, {}, time.time(), 0
     bar = tqdm(total=len(tasks) * episodes, desc=f"eval {tc.suite}", unit="ep")
     for k in tasks:
         name = sim.SUITES[tc.suite][k].name
         env = sim.make_env(tc.suite, k, robot=tc.robot, image_size=128, seed=eval_seed(k, 0, seed))
-        wins = 0
+        wins, kinds, grasps = 0, dict.fromkeys(Outcome.KINDS, 0), {"success": [], "failed": []}
         for i in range(episodes):
             vid = os.path.join(run, "videos", f"{name}-{i}.mp4") if video and i < 2 else None
             if vid:
                 os.makedirs(os.path.dirname(vid), exist_ok=True)
-            ok, n = rollout(env, k, composer, model, tc, eval_seed(k, i, seed), device, vid, sampler)
+            ok, n, outcome = rollout(env, k, composer, model, tc, eval_seed(k, i, seed), device, vid, sampler)
             wins += ok
+            kinds[outcome.kind(ok)] += 1
+            if outcome.grasp_xy_cm is not None:
+                grasps["success" if ok else "failed"].append(outcome.grasp_xy_cm)
             total_steps += n
             bar.update(1)
             bar.set_postfix(task=name[:20], success=f"{wins}/{i + 1}")
         env.close()
         per_task[name] = wins / episodes
+        outcomes[name] = kinds
+        grasp_cm[name] = {k: round(_median(v), 2) if v else None for k, v in grasps.items()}
     bar.close()
     mean = sum(per_task.values()) / len(per_task)
     return {"suite": tc.suite, "robot": tc.robot, "variant": tc.variant, "seed": tc.seed, "eval_seed": seed,
             "demos": tc.demos, "steps": tc.steps, "preset": tc.preset, "sampler": sampler, "episodes": episodes,
             "unet": unet_name(cfgs["planner"]),
-            "tasks": per_task,
+            "tasks": per_task, "outcomes": outcomes, "grasp_xy_cm_median": grasp_cm,
             "mean": mean, "wall_s": round(time.time() - t0, 1), "control_steps": total_steps, "run": run,
             "commit": git_commit(), "train_commit": _run_commit(run),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
@@ -1115,10 +1153,23 @@ def _run_commit(run: str) -> str:
         return json.load(f).get("commit", "nogit")
 
 
+def _median(v: list) -> float:
+    return float(torch.tensor(v).median())
+
+
 def success_table(result: dict) -> str:
-    lines = ["| task | success |", "|---|---|"]
-    lines += [f"| {name} | {100 * s:.0f}% |" for name, s in result["tasks"].items()]
-    lines.append(f"| **mean** | **{100 * result['mean']:.1f}%** |")
+    """Success per task and the mean; with outcomes, the failures by kind and the grasp error (Outcome)."""
+    kinds = Outcome.KINDS[1:]
+    lines = ["| task | success | " + " | ".join(f"failed: {k}" for k in kinds) + " | grasp xy error cm, success / failed |",
+             "|---|---|" + "---|" * (len(kinds) + 1)]
+    outcomes, grasp = result.get("outcomes", {}), result.get("grasp_xy_cm_median", {})
+    for name, s in result["tasks"].items():
+        n = outcomes.get(name, {})
+        cm = grasp.get(name, {})
+        cm = " / ".join("—" if cm.get(k) is None else f"{cm[k]:.1f}" for k in ("success", "failed"))
+        lines.append(f"| {name} | {100 * s:.0f}% | " + " | ".join(str(n.get(k, "—")) for k in kinds) + f" | {cm} |")
+    total = {k: sum(n.get(k, 0) for n in outcomes.values()) for k in kinds}
+    lines.append(f"| **mean** | **{100 * result['mean']:.1f}%** | " + " | ".join(str(total[k]) for k in kinds) + " | |")
     return "\n".join(lines)
 
 

@@ -1608,6 +1608,7 @@ def test_ssi_end_to_end_train_and_eval(_ssi_tiny_run):
     assert "| **mean** |" in r.stdout
     res = json.loads((run / "eval-0.json").read_text())
     assert len(res["tasks"]) == 2 and 0.0 <= res["mean"] <= 1.0 and res["episodes"] == 1
+    assert all(sum(kinds.values()) == 1 for kinds in res["outcomes"].values()) and "failed: lifted nothing" in r.stdout
     assert any(f.startswith("goal-ssi-0-") for f in os.listdir(_ssi_tiny_run / "results"))
 
 
@@ -1662,6 +1663,32 @@ def test_ssi_train_unet_flag_is_stored_with_the_run_and_rebuilt(_ssi_tiny_run):
     model = planner.DAP(cfgs["planner"])
     model.load_state_dict(ssi.load_file(os.path.join(run, "planner.pt")))   # as eval loads it
     assert len(model.unet.down) == 2 and ssi.unet_name(model.cfg) == "16-32" != ssi.preset_unet("cpu")
+
+
+def test_ssi_outcome_tells_a_grasp_from_a_miss():
+    env = sim.make_env("spatial", 0, render=False)   # two red cubes: lifting the other one is its own kind
+    env.reset(seed=5)
+    expert = ssi.Outcome(env)
+    while True:
+        a = env.expert_action()
+        expert.observe(env, a)
+        _, _, terminated, truncated, info = env.step(a)
+        if terminated or truncated:
+            break
+    assert info["success"] and expert.kind(True) == "success"
+    assert expert.lifted == {"cube_t"} and expert.grasp_xy_cm < 0.5
+    env.reset(seed=5)
+    idle = ssi.Outcome(env)
+    for _ in range(10):   # closes where it starts, above the table's middle
+        a = torch.tensor([0, 0, 0, 0, 0, 0, 1.0])
+        idle.observe(env, a)
+        env.step(a)
+    assert idle.kind(False) == "lifted nothing" and idle.grasp_xy_cm > 5
+    idle.lifted = {"cube_d"}
+    assert idle.kind(False) == "lifted another object"
+    drawer = sim.make_env("goal", 0, render=False)
+    drawer.reset(seed=5)
+    assert ssi.Outcome(drawer).kind(False) == "no pick to check"
 
 
 def test_ssi_existing_run_without_resume_is_refused(_ssi_tiny_run):
