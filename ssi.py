@@ -1168,7 +1168,7 @@ def success_table(result: dict) -> str:
         cm = grasp.get(name, {})
         cm = " / ".join("—" if cm.get(k) is None else f"{cm[k]:.1f}" for k in ("success", "failed"))
         lines.append(f"| {name} | {100 * s:.0f}% | " + " | ".join(str(n.get(k, "—")) for k in kinds) + f" | {cm} |")
-    total = {k: sum(n.get(k, 0) for n in outcomes.values()) for k in kinds}
+    total = {k: sum(n.get(k, 0) for n in outcomes.values()) if outcomes else "—" for k in kinds}
     lines.append(f"| **mean** | **{100 * result['mean']:.1f}%** | " + " | ".join(str(total[k]) for k in kinds) + " | |")
     return "\n".join(lines)
 
