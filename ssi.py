@@ -1141,7 +1141,7 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     mean = sum(per_task.values()) / len(per_task)
     return {"suite": tc.suite, "robot": tc.robot, "variant": tc.variant, "seed": tc.seed, "eval_seed": seed,
             "demos": tc.demos, "steps": tc.steps, "preset": tc.preset, "sampler": sampler, "episodes": episodes,
-            "unet": unet_name(cfgs["planner"]),
+            "unet": unet_name(cfgs["planner"].down_dims),
             "tasks": per_task, "outcomes": outcomes, "grasp_xy_cm_median": grasp_cm,
             "mean": mean, "wall_s": round(time.time() - t0, 1), "control_steps": total_steps, "run": run,
             "commit": git_commit(), "train_commit": _run_commit(run),
@@ -1194,13 +1194,13 @@ def cmd_eval(a) -> int:
 RESULT_SETTING = ("demos", "steps", "preset", "robot", "sampler", "unet")
 
 
-def unet_name(pcfg) -> str:
-    """The planner U-Net's channels, as results record them: '32-64'."""
-    return "-".join(map(str, pcfg.down_dims))
+def unet_name(down_dims) -> str:
+    """The planner U-Net's channels per level, as results record them: (32, 64, 128) -> '32-64-128'."""
+    return "-".join(map(str, down_dims))
 
 
 def preset_unet(preset: str) -> str:
-    return unet_name(planner.PlannerConfig.paper() if preset == "paper" else planner.PlannerConfig.cpu())
+    return unet_name((planner.PlannerConfig.paper() if preset == "paper" else planner.PlannerConfig.cpu()).down_dims)
 
 
 def result_setting(result: dict) -> dict:
@@ -1287,7 +1287,7 @@ def cmd_protocol(a) -> int:
         for seed in a.seeds:
             cell = {"suite": a.suite, "variant": variant, "seed": seed, "demos": a.demos,
                     "steps": a.steps or TrainConfig().steps, "preset": a.preset, "robot": a.robot, "commit": commit,
-                    "unet": "-".join(map(str, a.unet)) if a.unet else preset_unet(a.preset)}
+                    "unet": unet_name(a.unet) if a.unet else preset_unet(a.preset)}
             if os.path.exists(result_path(cell)):
                 print(f"{a.suite} {variant} seed {seed}: measured already")
                 continue
@@ -1296,7 +1296,7 @@ def cmd_protocol(a) -> int:
                     "--demos", str(a.demos), "--preset", a.preset, "--device", a.device, "--out", run]
             args += ["--steps", str(a.steps)] if a.steps else []
             args += ["--tasks", str(a.tasks)] if a.tasks else []
-            args += ["--unet", "-".join(map(str, a.unet))] if a.unet else []
+            args += ["--unet", unet_name(a.unet)] if a.unet else []
             if os.path.exists(os.path.join(run, "config.json")):
                 args = ["train", "--out", run, "--resume", "--device", a.device]
                 args += ["--steps", str(a.steps)] if a.steps else []

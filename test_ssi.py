@@ -1662,7 +1662,7 @@ def test_ssi_train_unet_flag_is_stored_with_the_run_and_rebuilt(_ssi_tiny_run):
     assert cfgs["planner"].down_dims == (16, 32)
     model = planner.DAP(cfgs["planner"])
     model.load_state_dict(ssi.load_file(os.path.join(run, "planner.pt")))   # as eval loads it
-    assert len(model.unet.down) == 2 and ssi.unet_name(model.cfg) == "16-32" != ssi.preset_unet("cpu")
+    assert len(model.unet.down) == 2 and ssi.unet_name(model.cfg.down_dims) == "16-32" != ssi.preset_unet("cpu")
 
 
 def test_ssi_outcome_tells_a_grasp_from_a_miss():
