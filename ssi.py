@@ -24,6 +24,7 @@ import hashlib
 import json
 import math
 import os
+import platform
 import re
 import subprocess
 import sys
@@ -254,11 +255,14 @@ class TrainConfig:
     variant: str = "ssi"
     preset: str = "cpu"
     seed: int = 0
-    steps: int = 3000               # planner optimisation steps (~20 min at batch 64 on 2 cores)
+    steps: int = 3000               # planner optimisation steps (9.6 min at batch 64 on 2 cores here)
     batch: int = 64
     depth_steps: int = 500
-    layout_steps: int = 250         # 8 phrases a frame: ~1 s a step here, the dearest perception stage
-    motion_steps: int = 700
+    layout_steps: int = 750         # held-out recall / precision of named objects at 250 steps 0.942 / 0.944
+                                    # (spatial), at 750 0.976 / 0.976 (spatial) and 0.971 / 0.974 (goal):
+                                    # the target is ≥ 0.95 / ≥ 0.9. 8 phrases a frame, ~0.3 s a step at 2 threads
+    motion_steps: int = 3500        # held-out ADE against 'points stay still' (spatial): 700 steps 0.75×, 2100
+                                    # 0.55×, 3500 0.46× (the target: ≤ 0.5×); ~12 steps/s at 2 threads here
     perception_batch: int = 32
     frame_stride: int = 4           # perception trains on every 4th frame: neighbours are near-duplicates
     motion_stride: int = 2          # track windows start every 2nd frame
@@ -1311,10 +1315,22 @@ def cmd_protocol(a) -> int:
 # ---------------------------------------------------------------------------------------------------------------
 # `bench`: every module's speed and one action chunk end to end, the last line a JSON object.
 
+def machine() -> str:
+    """The CPU, cores and torch build the figures were measured on: the same code measured 48.9 ms and 19.8 ms per
+    DDIM-16 chunk on two 2-core machines of this project (an AMD EPYC, an Intel Xeon with AVX-512)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
+    except OSError:
+        cpu = ""
+    return f"{cpu or platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
+
+
 def cmd_bench(a) -> int:
     torch.set_num_threads(a.threads)
     every = not (a.sim or a.planner or a.perception)
-    out = {}
+    out = {"machine": machine(), "threads": a.threads}
+    print(f"machine: {out['machine']}, {a.threads} threads")
     if a.sim or every:
         r = sim.bench()
         print(f"sim: {r['sim_steps_per_s']:.0f} control steps/s with both cameras at 128², "

@@ -1491,6 +1491,17 @@ def test_planner_bench_keys():
     assert r["params"] > 0 and r["train_samples_per_s"] > 0 and r["chunk_ms_ddpm100"] > 0
 
 
+def test_bench_json_names_the_machine_it_measured(capsys):
+    n = torch.get_num_threads()
+    try:
+        assert ssi.main(["bench", "--perception", "--threads", "1"]) == 0
+    finally:
+        torch.set_num_threads(n)
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert "cores, torch" in last["machine"] and last["threads"] == 1
+    assert all(last[k] > 0 for k in ("depth_ms", "layout_ms", "motion_ms"))
+
+
 # ==============================================================================================================
 # ssi
 
