@@ -258,11 +258,13 @@ class TrainConfig:
     steps: int = 3000               # planner optimisation steps (9.6 min at batch 64 on 2 cores here)
     batch: int = 64
     depth_steps: int = 500
-    layout_steps: int = 750         # held-out recall / precision of named objects at 250 steps 0.942 / 0.944
-                                    # (spatial), at 750 0.976 / 0.976 (spatial) and 0.971 / 0.974 (goal):
-                                    # the target is ≥ 0.95 / ≥ 0.9. 8 phrases a frame, ~0.3 s a step at 2 threads
-    motion_steps: int = 3500        # held-out ADE against 'points stay still' (spatial): 700 steps 0.75×, 2100
-                                    # 0.55×, 3500 0.46× (the target: ≤ 0.5×); ~12 steps/s at 2 threads here
+    layout_steps: int = 1500        # held-out recall / precision of named objects (target ≥ 0.95 / ≥ 0.9): 250
+                                    # steps 0.942 / 0.944 (spatial); 750 steps 0.976 / 0.976 (spatial), 0.971 /
+                                    # 0.974 (goal), 0.960 / 0.964 (object), 0.943 / 0.950 (long); 1500 steps long
+                                    # 0.966 / 0.971. 8 phrases a frame, ~0.3 s a step at 2 threads
+    motion_steps: int = 7000        # held-out ADE against 'points stay still' (target ≤ 0.5×): spatial 700 steps
+                                    # 0.75×, 2100 0.55×, 3500 0.46×; goal (more motion per scene) 3500 0.56×,
+                                    # 7000 0.44×; ~12 steps/s at 2 threads here
     perception_batch: int = 32
     frame_stride: int = 4           # perception trains on every 4th frame: neighbours are near-duplicates
     motion_stride: int = 2          # track windows start every 2nd frame
