@@ -1147,7 +1147,7 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     mean = sum(per_task.values()) / len(per_task)
     return {"suite": tc.suite, "robot": tc.robot, "variant": tc.variant, "seed": tc.seed, "eval_seed": seed,
             "demos": tc.demos, "steps": tc.steps, "preset": tc.preset, "sampler": sampler, "episodes": episodes,
-            "unet": unet_name(cfgs["planner"].down_dims),
+            "unet": unet_name(cfgs["planner"].down_dims), "perception": perception_name(tc),
             "tasks": per_task, "outcomes": outcomes, "grasp_xy_cm_median": grasp_cm,
             "mean": mean, "wall_s": round(time.time() - t0, 1), "control_steps": total_steps, "run": run,
             "commit": git_commit(), "train_commit": _run_commit(run),
@@ -1194,10 +1194,10 @@ def cmd_eval(a) -> int:
 # ---------------------------------------------------------------------------------------------------------------
 # Results: one JSON per (suite, variant, training seed, setting, commit) under results/; tables are built from these
 # files only, so the protocol can be completed over several sittings and every cell says how many seeds it holds.
-# The setting (demos, planner steps, preset, robot, sampler, U-Net) keys both the file name and the table row:
-# budgets and architectures never mix.
+# The setting (demos, planner steps, preset, robot, sampler, U-Net, perception budgets) keys both the file name and
+# the table row: budgets and architectures never mix.
 
-RESULT_SETTING = ("demos", "steps", "preset", "robot", "sampler", "unet")
+RESULT_SETTING = ("demos", "steps", "preset", "robot", "sampler", "unet", "perception")
 
 
 def unet_name(down_dims) -> str:
@@ -1209,16 +1209,26 @@ def preset_unet(preset: str) -> str:
     return unet_name((planner.PlannerConfig.paper() if preset == "paper" else planner.PlannerConfig.cpu()).down_dims)
 
 
+def perception_name(tc: TrainConfig) -> str:
+    """The perception training budgets the variant's planner read, e.g. 'depth500-layout1500-motion7000'; 'none'
+    for one that reads no SSI (dp)."""
+    if not any(VARIANT_INPUTS.get(tc.variant, {}).get(k) for k in ("use_depth", "use_layout", "use_tracks")):
+        return "none"
+    return f"depth{tc.depth_steps}-layout{tc.layout_steps}-motion{tc.motion_steps}"
+
+
 def result_setting(result: dict) -> dict:
-    """The result's setting, TrainConfig's defaults (and its preset's U-Net) for the fields it lacks."""
-    tc = TrainConfig()
-    st = {k: result.get(k, getattr(tc, k)) for k in RESULT_SETTING if k != "unet"}
-    return {**st, "unet": result.get("unet", preset_unet(st["preset"]))}
+    """The result's setting, TrainConfig's defaults (its preset's U-Net, its variant's perception) for the fields
+    it lacks."""
+    tc = TrainConfig(variant=result.get("variant", "ssi"))
+    st = {k: result.get(k, getattr(tc, k)) for k in RESULT_SETTING if k not in ("unet", "perception")}
+    return {**st, "unet": result.get("unet", preset_unet(st["preset"])),
+            "perception": result.get("perception", perception_name(tc))}
 
 
 def setting_tags(result: dict) -> list[str]:
     """What sets a result apart from the defaults, e.g. ['10000 steps', '32-64-128 unet']."""
-    st, default = result_setting(result), result_setting({})
+    st, default = result_setting(result), result_setting({"variant": result.get("variant", "ssi")})
     default["unet"] = preset_unet(st["preset"])
     return [f"{v} {k}" for k, v in st.items() if v != default[k]]
 
@@ -1231,8 +1241,10 @@ def sampler_tag(sampler: str) -> str:
 def result_path(result: dict, folder: str = "results") -> str:
     st = result_setting(result)
     unet = "" if st["unet"] == preset_unet(st["preset"]) else f"-u{st['unet']}"
+    budgets = st["perception"] != perception_name(TrainConfig(variant=result["variant"]))
     return os.path.join(folder, f"{result['suite']}-{result['variant']}-{result['seed']}-d{st['demos']}-s{st['steps']}-"
-                                f"{st['preset']}-{st['robot']}{unet}{sampler_tag(st['sampler'])}-"
+                                f"{st['preset']}-{st['robot']}{unet}{'-p' + st['perception'] if budgets else ''}"
+                                f"{sampler_tag(st['sampler'])}-"
                                 f"{result.get('train_commit', result['commit'])}.json")
 
 

@@ -1750,6 +1750,14 @@ def test_ssi_results_table_marks_missing_cells(tmp_path):
     assert "| ssi (100 steps) | — | 10.0 (n=1) |" in table                 # another budget: its own row
     assert f"| ssi ({unet}-128 unet) | — | 40.0 (n=1) |" in table and f"-u{unet}-128-" in old   # another U-Net too
     assert "| dp | — | 50.0 (n=1) |" in table
+    # perception trained on other budgets: its own row and file; dp reads no SSI, so it has none to differ in
+    budgets = "depth500-layout250-motion700"
+    path = ssi.write_result({"suite": "spatial", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.6,
+                             "perception": budgets}, str(tmp_path))
+    assert f"-p{budgets}-abc.json" in path and budgets != ssi.perception_name(ssi.TrainConfig())
+    assert ssi.perception_name(ssi.TrainConfig(variant="dp")) == "none"
+    table = ssi.results_table(str(tmp_path))
+    assert f"| ssi ({budgets} perception) | 60.0 (n=1) | — |" in table and "| ssi | 70.0 (n=1) |" in table
     # re-evaluations on a fresh clone (every file the same mtime): the newest recorded time wins, not the name
     for commit, finished, mean in (("zz9", "2026-01-02T00:00:00Z", 0.3), ("aa1", "2026-01-03T00:00:00Z", 0.2)):
         ssi.write_result({"suite": "goal", "variant": "dp", "seed": 0, "commit": commit, "mean": mean,
