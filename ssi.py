@@ -263,8 +263,9 @@ class TrainConfig:
                                     # 0.974 (goal), 0.960 / 0.964 (object), 0.943 / 0.950 (long); 1500 steps long
                                     # 0.966 / 0.971. 8 phrases a frame, ~0.3 s a step at 2 threads
     motion_steps: int = 7000        # held-out ADE against 'points stay still' (target ≤ 0.5×): spatial 700 steps
-                                    # 0.75×, 2100 0.55×, 3500 0.46×; goal (more motion per scene) 3500 0.56×,
-                                    # 7000 0.44×; ~12 steps/s at 2 threads here
+                                    # 0.75×, 2100 0.55×, 3500 0.46×, 7000 0.35×; goal (more motion per scene)
+                                    # 3500 0.56×, 7000 0.44×; object 7000 0.35×; long 7000 0.58× (missed); ~12
+                                    # steps/s at 2 threads here
     perception_batch: int = 32
     frame_stride: int = 4           # perception trains on every 4th frame: neighbours are near-duplicates
     motion_stride: int = 2          # track windows start every 2nd frame
