@@ -1213,7 +1213,7 @@ def preset_unet(preset: str) -> str:
 def perception_name(tc: TrainConfig) -> str:
     """The perception training budgets the variant's planner read, e.g. 'depth500-layout1500-motion7000'; 'none'
     for one that reads no SSI (dp)."""
-    if not any(VARIANT_INPUTS.get(tc.variant, {}).get(k) for k in ("use_depth", "use_layout", "use_tracks")):
+    if not reads_ssi(module_configs(tc)["planner"]):
         return "none"
     return f"depth{tc.depth_steps}-layout{tc.layout_steps}-motion{tc.motion_steps}"
 
