@@ -241,6 +241,9 @@ def cmd_collect(a) -> int:
 # The run's configuration. config.json holds this plus every module's config, the variant and the git commit.
 
 STAGES = ("all", "collect", "depth", "layout", "motion", "planner")
+# ICMP training steps per suite: the long suite's videos are ~1.5x as long (two objects move in turn) and its
+# track predictor needs twice the others' steps to meet the ADE target (figures at TrainConfig.motion_steps)
+MOTION_STEPS = {"spatial": 7000, "goal": 7000, "object": 7000, "long": 14000}
 
 
 @dataclass
@@ -262,10 +265,10 @@ class TrainConfig:
                                     # steps 0.942 / 0.944 (spatial); 750 steps 0.976 / 0.976 (spatial), 0.971 /
                                     # 0.974 (goal), 0.960 / 0.964 (object), 0.943 / 0.950 (long); 1500 steps long
                                     # 0.966 / 0.971. 8 phrases a frame, ~0.3 s a step at 2 threads
-    motion_steps: int = 7000        # held-out ADE against 'points stay still' (target ≤ 0.5×): spatial 700 steps
-                                    # 0.75×, 2100 0.55×, 3500 0.46×, 7000 0.35×; goal (more motion per scene)
-                                    # 3500 0.56×, 7000 0.44×; object 7000 0.35×; long 7000 0.58× (missed); ~12
-                                    # steps/s at 2 threads here
+    motion_steps: int | None = None # None: the suite's MOTION_STEPS. Held-out ADE against 'points stay still'
+                                    # (target ≤ 0.5×): spatial 700 steps 0.75×, 2100 0.55×, 3500 0.46×, 7000
+                                    # 0.35×; goal (more motion per scene) 3500 0.56×, 7000 0.44×; object 7000
+                                    # 0.35×; long 7000 0.58×, 14000 0.48×; ~12 steps/s at 2 threads here
     perception_batch: int = 32
     frame_stride: int = 4           # perception trains on every 4th frame: neighbours are near-duplicates
     motion_stride: int = 2          # track windows start every 2nd frame
@@ -276,6 +279,10 @@ class TrainConfig:
                                     # is the paper's simulation setting
     checkpoint_every: int = 500
     text_backend: str = "hash"
+
+    def __post_init__(self):
+        if self.motion_steps is None:
+            self.motion_steps = MOTION_STEPS[self.suite]
 
     @property
     def sampler(self) -> str:
@@ -1221,7 +1228,7 @@ def perception_name(tc: TrainConfig) -> str:
 def result_setting(result: dict) -> dict:
     """The result's setting, TrainConfig's defaults (its preset's U-Net, its variant's perception) for the fields
     it lacks."""
-    tc = TrainConfig(variant=result.get("variant", "ssi"))
+    tc = TrainConfig(suite=result.get("suite", "spatial"), variant=result.get("variant", "ssi"))
     st = {k: result.get(k, getattr(tc, k)) for k in RESULT_SETTING if k not in ("unet", "perception")}
     return {**st, "unet": result.get("unet", preset_unet(st["preset"])),
             "perception": result.get("perception", perception_name(tc))}
@@ -1229,7 +1236,8 @@ def result_setting(result: dict) -> dict:
 
 def setting_tags(result: dict) -> list[str]:
     """What sets a result apart from the defaults, e.g. ['10000 steps', '32-64-128 unet']."""
-    st, default = result_setting(result), result_setting({"variant": result.get("variant", "ssi")})
+    st = result_setting(result)
+    default = result_setting({"suite": result.get("suite", "spatial"), "variant": result.get("variant", "ssi")})
     default["unet"] = preset_unet(st["preset"])
     return [f"{v} {k}" for k, v in st.items() if v != default[k]]
 
@@ -1242,7 +1250,7 @@ def sampler_tag(sampler: str) -> str:
 def result_path(result: dict, folder: str = "results") -> str:
     st = result_setting(result)
     unet = "" if st["unet"] == preset_unet(st["preset"]) else f"-u{st['unet']}"
-    budgets = st["perception"] != perception_name(TrainConfig(variant=result["variant"]))
+    budgets = st["perception"] != perception_name(TrainConfig(suite=result["suite"], variant=result["variant"]))
     return os.path.join(folder, f"{result['suite']}-{result['variant']}-{result['seed']}-d{st['demos']}-s{st['steps']}-"
                                 f"{st['preset']}-{st['robot']}{unet}{'-p' + st['perception'] if budgets else ''}"
                                 f"{sampler_tag(st['sampler'])}-"

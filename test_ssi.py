@@ -1756,6 +1756,11 @@ def test_ssi_results_table_marks_missing_cells(tmp_path):
                              "perception": budgets}, str(tmp_path))
     assert f"-p{budgets}-abc.json" in path and budgets != ssi.perception_name(ssi.TrainConfig())
     assert ssi.perception_name(ssi.TrainConfig(variant="dp")) == "none"
+    # the long suite's default ICMP budget is its own: a long result on it is the default row, not a tagged one
+    long_default = ssi.perception_name(ssi.TrainConfig(suite="long"))
+    assert long_default != ssi.perception_name(ssi.TrainConfig()) and "motion14000" in long_default
+    result = {"suite": "long", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.5, "perception": long_default}
+    assert ssi.result_path(result).endswith("-panda-abc.json") and ssi.setting_tags(result) == []
     table = ssi.results_table(str(tmp_path))
     assert f"| ssi ({budgets} perception) | 60.0 (n=1) | — |" in table and "| ssi | 70.0 (n=1) |" in table
     # re-evaluations on a fresh clone (every file the same mtime): the newest recorded time wins, not the name
