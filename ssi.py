@@ -1228,17 +1228,22 @@ def perception_name(tc: TrainConfig) -> str:
 def result_setting(result: dict) -> dict:
     """The result's setting, TrainConfig's defaults (its preset's U-Net, its variant's perception) for the fields
     it lacks."""
-    tc = TrainConfig(suite=result.get("suite", "spatial"), variant=result.get("variant", "ssi"))
+    tc = TrainConfig(**{k: result[k] for k in ("suite", "variant") if k in result})
     st = {k: result.get(k, getattr(tc, k)) for k in RESULT_SETTING if k not in ("unet", "perception")}
     return {**st, "unet": result.get("unet", preset_unet(st["preset"])),
             "perception": result.get("perception", perception_name(tc))}
 
 
+def default_setting(result: dict) -> dict:
+    """The setting of a result of the same suite and variant on TrainConfig's defaults, the U-Net its own
+    preset's (a paper-preset result differs in its preset, not also in the U-Net that comes with it)."""
+    default = result_setting({k: result[k] for k in ("suite", "variant") if k in result})
+    return {**default, "unet": preset_unet(result.get("preset", default["preset"]))}
+
+
 def setting_tags(result: dict) -> list[str]:
     """What sets a result apart from the defaults, e.g. ['10000 steps', '32-64-128 unet']."""
-    st = result_setting(result)
-    default = result_setting({"suite": result.get("suite", "spatial"), "variant": result.get("variant", "ssi")})
-    default["unet"] = preset_unet(st["preset"])
+    st, default = result_setting(result), default_setting(result)
     return [f"{v} {k}" for k, v in st.items() if v != default[k]]
 
 
@@ -1248,9 +1253,9 @@ def sampler_tag(sampler: str) -> str:
 
 
 def result_path(result: dict, folder: str = "results") -> str:
-    st = result_setting(result)
-    unet = "" if st["unet"] == preset_unet(st["preset"]) else f"-u{st['unet']}"
-    budgets = st["perception"] != perception_name(TrainConfig(suite=result["suite"], variant=result["variant"]))
+    st, default = result_setting(result), default_setting(result)
+    unet = "" if st["unet"] == default["unet"] else f"-u{st['unet']}"
+    budgets = st["perception"] != default["perception"]
     return os.path.join(folder, f"{result['suite']}-{result['variant']}-{result['seed']}-d{st['demos']}-s{st['steps']}-"
                                 f"{st['preset']}-{st['robot']}{unet}{'-p' + st['perception'] if budgets else ''}"
                                 f"{sampler_tag(st['sampler'])}-"
