@@ -17,6 +17,7 @@ Sub-commands (``python ssi.py <cmd> --help`` for every flag):
 
 Library use:
     tokens, mask = text_features(["pick up the red cube and place it on the plate"])   # (1, L, 64), (1, L)
+    targets = target_actions(ep["actions"], ep["proprio"])   # (T, 7): the tool positions the deltas commanded
 """
 import argparse
 import functools
@@ -274,6 +275,10 @@ class TrainConfig:
     motion_stride: int = 2          # track windows start every 2nd frame
     motion_size: int = 64           # motion training frames are kept at this size (the cpu model's input)
     boxes_per_phrase: int = 4       # LGOL boxes kept per phrase (a suite has at most two identical objects)
+    actions: str = "delta"          # what the planner predicts: "delta" = the demonstrations' OSC delta actions
+                                    # (LIBERO's); "target" = the tool positions they commanded, turned back into a
+                                    # delta from the measured pose as each is executed (Diffusion Policy's position
+                                    # control, which it found better than velocity control)
     shift: float = 4 / 128          # planner augmentation: ±4 px at 128², the same on RGB, D, B and T
     ddim_steps: int = 16            # rollouts sample with DDIM-16 (the paper's robot setting); eval --sampler ddpm100
                                     # is the paper's simulation setting
@@ -757,7 +762,8 @@ def planner_batch(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig, g: torc
     raw = t[:, None] - (To - 1) + torch.arange(H)
     a = cache["actions"][start[:, None] + raw.clamp(0, None).minimum(length[:, None] - 1)].clone()
     past = raw >= length[:, None]
-    a[..., :6] = a[..., :6].masked_fill(past[..., None], 0.0)
+    hold = slice(3, 6) if tc.actions == "target" else slice(0, 6)   # a target holds the last one's position
+    a[..., hold] = a[..., hold].masked_fill(past[..., None], 0.0)
     rgb = cache["rgb"][o].float() / 255
     dep, boxes, scores, tracks = None, None, None, None
     if "depth" in cache:
@@ -917,6 +923,28 @@ def load_perception(run: str, cfgs: dict, tc: TrainConfig, sampling: str, device
                               boxes_per_phrase=tc.boxes_per_phrase, text_backend=tc.text_backend).to(device)
 
 
+ACTIONS = ("delta", "target")
+
+
+def target_actions(actions: torch.Tensor, proprio: torch.Tensor, pos_scale: float = sim.SimConfig.pos_scale
+                   ) -> torch.Tensor:
+    """Delta actions (..., 7) with the proprio (..., PROPRIO_DIM) they were taken at → position-target actions: xyz
+    the tool position each one commanded (measured position + scaled delta, world frame, metres); rotation deltas
+    and the gripper unchanged."""
+    out = actions.clone()
+    out[..., :3] = proprio[..., :3] + actions[..., :3] * pos_scale
+    return out
+
+
+def delta_action(target: torch.Tensor, proprio: torch.Tensor, pos_scale: float = sim.SimConfig.pos_scale
+                 ) -> torch.Tensor:
+    """A position-target action (7,) → the simulator's delta action from the measured tool position in proprio
+    (env.step clips it to [-1, 1]); the inverse of target_actions."""
+    out = target.clone()
+    out[:3] = (target[:3] - proprio[:3].to(target)) / pos_scale
+    return out
+
+
 def cmd_train(a) -> int:
     import shutil
     run = a.out or os.path.join("runs", f"{a.suite}-{a.variant}-{a.seed}")
@@ -927,7 +955,7 @@ def cmd_train(a) -> int:
         if os.path.exists(os.path.join(run, "config.json")) and a.stage in ("all", "planner"):
             raise ValueError(f"run folder {run} exists: pass --resume to continue it, or --out for a new run")
         tc = TrainConfig(suite=a.suite, robot=a.robot, tasks=a.tasks, demos=a.demos, variant=a.variant,
-                         preset=a.preset, seed=a.seed)
+                         preset=a.preset, seed=a.seed, actions=a.actions)
         for field in ("steps", "batch", "perception_demos"):
             if getattr(a, field):
                 setattr(tc, field, getattr(a, field))
@@ -978,6 +1006,8 @@ def cmd_train(a) -> int:
                         cache_path)
         barrier()
         cache = load_file(cache_path, "SSI cache")
+        if tc.actions == "target":   # the cache keeps the recorded deltas: every variant and seed shares it
+            cache["actions"] = target_actions(cache["actions"], cache["proprio"])
         log = RunLog(os.path.join(run, "log.jsonl"))
         train_planner(tc, pcfg, cache, run, device, log, a.resume)
         if rank == 0:
@@ -1109,6 +1139,8 @@ def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig
             action = policy.act(step)
         else:
             action = policy.act(lambda o=obs: perceive(composer, o, phrases, pcfg, g, device, tc.text_backend)[0])
+        if tc.actions == "target":
+            action = delta_action(action.cpu(), obs["proprio"], env.cfg.pos_scale)
         outcome.observe(env, action.cpu())
         obs, _, terminated, truncated, info = env.step(action.cpu())
         steps += 1
@@ -1155,6 +1187,7 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     mean = sum(per_task.values()) / len(per_task)
     return {"suite": tc.suite, "robot": tc.robot, "variant": tc.variant, "seed": tc.seed, "eval_seed": seed,
             "demos": tc.demos, "steps": tc.steps, "preset": tc.preset, "sampler": sampler, "episodes": episodes,
+            "n_tasks": len(tasks), "actions": tc.actions,
             "unet": unet_name(cfgs["planner"].down_dims), "perception": perception_name(tc),
             "tasks": per_task, "outcomes": outcomes, "grasp_xy_cm_median": grasp_cm,
             "mean": mean, "wall_s": round(time.time() - t0, 1), "control_steps": total_steps, "run": run,
@@ -1202,10 +1235,10 @@ def cmd_eval(a) -> int:
 # ---------------------------------------------------------------------------------------------------------------
 # Results: one JSON per (suite, variant, training seed, setting, commit) under results/; tables are built from these
 # files only, so the protocol can be completed over several sittings and every cell says how many seeds it holds.
-# The setting (demos, planner steps, preset, robot, sampler, U-Net, perception budgets) keys both the file name and
-# the table row: budgets and architectures never mix.
+# The setting (tasks, demos, planner steps, preset, robot, sampler, U-Net, perception budgets, action space) keys
+# both the file name and the table row: budgets and architectures never mix, nor a few tasks' mean with a suite's.
 
-RESULT_SETTING = ("demos", "steps", "preset", "robot", "sampler", "unet", "perception")
+RESULT_SETTING = ("tasks", "demos", "steps", "preset", "robot", "sampler", "unet", "perception", "actions")
 
 
 def unet_name(down_dims) -> str:
@@ -1229,8 +1262,9 @@ def result_setting(result: dict) -> dict:
     """The result's setting, TrainConfig's defaults (its preset's U-Net, its variant's perception) for the fields
     it lacks."""
     tc = TrainConfig(**{k: result[k] for k in ("suite", "variant") if k in result})
-    st = {k: result.get(k, getattr(tc, k)) for k in RESULT_SETTING if k not in ("unet", "perception")}
-    return {**st, "unet": result.get("unet", preset_unet(st["preset"])),
+    st = {k: result.get(k, getattr(tc, k)) for k in RESULT_SETTING if k not in ("tasks", "unet", "perception")}
+    return {"tasks": result.get("n_tasks", len(result.get("tasks") or sim.SUITES[tc.suite])), **st,
+            "unet": result.get("unet", preset_unet(st["preset"])),
             "perception": result.get("perception", perception_name(tc))}
 
 
@@ -1256,9 +1290,11 @@ def result_path(result: dict, folder: str = "results") -> str:
     st, default = result_setting(result), default_setting(result)
     unet = "" if st["unet"] == default["unet"] else f"-u{st['unet']}"
     budgets = st["perception"] != default["perception"]
-    return os.path.join(folder, f"{result['suite']}-{result['variant']}-{result['seed']}-d{st['demos']}-s{st['steps']}-"
-                                f"{st['preset']}-{st['robot']}{unet}{'-p' + st['perception'] if budgets else ''}"
-                                f"{sampler_tag(st['sampler'])}-"
+    tasks = "" if st["tasks"] == default["tasks"] else f"-t{st['tasks']}"
+    actions = "" if st["actions"] == default["actions"] else f"-{st['actions']}"
+    return os.path.join(folder, f"{result['suite']}-{result['variant']}-{result['seed']}{tasks}-d{st['demos']}-"
+                                f"s{st['steps']}-{st['preset']}-{st['robot']}{unet}"
+                                f"{'-p' + st['perception'] if budgets else ''}{actions}{sampler_tag(st['sampler'])}-"
                                 f"{result.get('train_commit', result['commit'])}.json")
 
 
@@ -1319,13 +1355,15 @@ def cmd_protocol(a) -> int:
         for seed in a.seeds:
             cell = {"suite": a.suite, "variant": variant, "seed": seed, "demos": a.demos,
                     "steps": a.steps or TrainConfig().steps, "preset": a.preset, "robot": a.robot, "commit": commit,
-                    "unet": unet_name(a.unet) if a.unet else preset_unet(a.preset)}
+                    "unet": unet_name(a.unet) if a.unet else preset_unet(a.preset), "actions": a.actions,
+                    "n_tasks": len(task_indices(a.suite, a.tasks))}
             if os.path.exists(result_path(cell)):
                 print(f"{a.suite} {variant} seed {seed}: measured already")
                 continue
-            run = os.path.join("runs", f"{a.suite}-{variant}-{seed}")
+            run = os.path.join("runs", os.path.basename(result_path(cell)).rsplit("-", 1)[0])   # the cell, any commit
             args = ["train", "--suite", a.suite, "--robot", a.robot, "--variant", variant, "--seed", str(seed),
-                    "--demos", str(a.demos), "--preset", a.preset, "--device", a.device, "--out", run]
+                    "--demos", str(a.demos), "--preset", a.preset, "--device", a.device, "--actions", a.actions,
+                    "--out", run]
             args += ["--steps", str(a.steps)] if a.steps else []
             args += ["--tasks", str(a.tasks)] if a.tasks else []
             args += ["--unet", unet_name(a.unet)] if a.unet else []
@@ -1506,6 +1544,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--batch", type=_positive, default=None, help="planner batch size (default 64)")
     q.add_argument("--unet", type=_unet, default=None, help="planner U-Net channels per level, e.g. 64-128-256 "
                                                               "(default: the preset's)")
+    q.add_argument("--actions", default="delta", choices=ACTIONS,
+                   help="what the planner predicts: delta actions (default) or the tool positions they command")
     q.add_argument("--perception-demos", type=_positive, default=None,
                    help=f"labelled videos per task for depth/layout/motion (default {TrainConfig.perception_demos})")
     q.add_argument("--perception-steps", type=_positive, default=None,
@@ -1532,6 +1572,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--tasks", type=_positive, default=None)
     q.add_argument("--preset", default="cpu", choices=PRESETS)
     q.add_argument("--unet", type=_unet, default=None, help="planner U-Net channels per level (default: the preset's)")
+    q.add_argument("--actions", default="delta", choices=ACTIONS)
     q.add_argument("--device", default="cpu")
 
     q = sub.add_parser("table", help="the results table from results/*.json")

@@ -1770,3 +1770,39 @@ def test_ssi_results_table_marks_missing_cells(tmp_path):
     for f in tmp_path.iterdir():
         os.utime(f, (1e9, 1e9))
     assert "| dp | — | 20.0 (n=1) |" in ssi.results_table(str(tmp_path))
+    # a mean over the first few tasks, or of a planner predicting position targets, is a row of its own
+    few = ssi.write_result({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.7, "n_tasks": 4,
+                            "actions": "target"}, str(tmp_path))
+    assert "-0-t4-d10-" in few and "-target-abc.json" in few
+    assert "| dp (4 tasks, target actions) | — | 70.0 (n=1) |" in ssi.results_table(str(tmp_path))
+
+
+def test_ssi_target_actions_replay_the_expert_and_hold_past_the_end():
+    """Position targets are the recorded deltas' exact inverse on the demonstrated path: executed through
+    delta_action from the measured pose they reproduce the expert's actions and its success."""
+    env = sim.make_env("spatial", 0, "panda", render=False)
+    ep = sim.record_episode(env, seed=3)
+    assert ep["success"]
+    targets = ssi.target_actions(ep["actions"], ep["proprio"], env.cfg.pos_scale)
+    assert targets[:, 3:].equal(ep["actions"][:, 3:])
+    obs, _ = env.reset(seed=3)
+    for t, target in enumerate(targets):
+        a = ssi.delta_action(target, obs["proprio"], env.cfg.pos_scale)
+        assert torch.allclose(a, ep["actions"][t], atol=1e-4), t
+        obs, _, terminated, truncated, info = env.step(a)
+        if terminated or truncated:
+            break
+    assert info["success"] and t == len(targets) - 1
+    # past an episode's end a target chunk holds the last commanded position, a delta chunk holds still
+    cache = {"actions": targets, "proprio": ep["proprio"], "rgb": torch.zeros(len(targets), 2, 3, 8, 8, dtype=torch.uint8),
+             "text": torch.zeros(1, 4), "length": torch.tensor([len(targets)]), "start": torch.tensor([0]),
+             "image_size": 128}
+    pcfg = planner.PlannerConfig.cpu(use_depth=False, use_layout=False, use_tracks=False, text_dim=4, image_size=8,
+                                     grid=4)
+    last = torch.tensor([len(targets) - 1])
+    for actions, held in (("target", targets[-1, :3]), ("delta", torch.zeros(3))):
+        tc = ssi.TrainConfig(actions=actions)
+        c = {**cache, "actions": targets if actions == "target" else ep["actions"]}
+        _, chunk = ssi.planner_batch(c, last, pcfg, tc, torch.Generator(), "cpu", augment=False)
+        assert torch.allclose(chunk[0, pcfg.n_obs_steps:, :3], held.expand(pcfg.horizon - pcfg.n_obs_steps, 3))
+        assert chunk[0, pcfg.n_obs_steps:, 3:6].abs().max() == 0
