@@ -753,7 +753,8 @@ def planner_batch(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig, g: torc
                   augment: bool = True) -> tuple[dict, torch.Tensor]:
     """Samples at global step indices idx (B,): To observation steps ending at t, and the chunk of H actions starting
     at t − To + 1 (Diffusion Policy's alignment; executed are pred[To−1 : To−1+n]). Indices are clamped inside the
-    episode; past its end the arm holds still (zero motion, the last gripper command)."""
+    episode; past its end the arm holds still (zero motion, or with tc.actions "target" the last commanded position;
+    the last gripper command)."""
     To, H = pcfg.n_obs_steps, pcfg.horizon
     ep = torch.searchsorted(cache["start"], idx, right=True) - 1
     start, length = cache["start"][ep], cache["length"][ep]
@@ -938,10 +939,10 @@ def target_actions(actions: torch.Tensor, proprio: torch.Tensor, pos_scale: floa
 
 def delta_action(target: torch.Tensor, proprio: torch.Tensor, pos_scale: float = sim.SimConfig.pos_scale
                  ) -> torch.Tensor:
-    """A position-target action (7,) → the simulator's delta action from the measured tool position in proprio
-    (env.step clips it to [-1, 1]); the inverse of target_actions."""
+    """Position-target actions (..., 7) → the simulator's delta actions from the measured tool position in proprio
+    (..., PROPRIO_DIM) (env.step clips them to [-1, 1]); the inverse of target_actions."""
     out = target.clone()
-    out[:3] = (target[:3] - proprio[:3].to(target)) / pos_scale
+    out[..., :3] = (target[..., :3] - proprio[..., :3].to(target)) / pos_scale
     return out
 
 
@@ -1286,16 +1287,21 @@ def sampler_tag(sampler: str) -> str:
     return "" if sampler == TrainConfig().sampler else f"-{sampler}"
 
 
-def result_path(result: dict, folder: str = "results") -> str:
+def cell_name(result: dict) -> str:
+    """The result's cell — suite, variant, training seed and what sets its setting apart — as one name: its result
+    file's name without the commit, and the protocol's run folder."""
     st, default = result_setting(result), default_setting(result)
     unet = "" if st["unet"] == default["unet"] else f"-u{st['unet']}"
     budgets = st["perception"] != default["perception"]
     tasks = "" if st["tasks"] == default["tasks"] else f"-t{st['tasks']}"
     actions = "" if st["actions"] == default["actions"] else f"-{st['actions']}"
-    return os.path.join(folder, f"{result['suite']}-{result['variant']}-{result['seed']}{tasks}-d{st['demos']}-"
-                                f"s{st['steps']}-{st['preset']}-{st['robot']}{unet}"
-                                f"{'-p' + st['perception'] if budgets else ''}{actions}{sampler_tag(st['sampler'])}-"
-                                f"{result.get('train_commit', result['commit'])}.json")
+    return (f"{result['suite']}-{result['variant']}-{result['seed']}{tasks}-d{st['demos']}-s{st['steps']}-"
+            f"{st['preset']}-{st['robot']}{unet}{'-p' + st['perception'] if budgets else ''}{actions}"
+            f"{sampler_tag(st['sampler'])}")
+
+
+def result_path(result: dict, folder: str = "results") -> str:
+    return os.path.join(folder, f"{cell_name(result)}-{result.get('train_commit', result['commit'])}.json")
 
 
 def write_result(result: dict, folder: str = "results") -> str:
@@ -1360,7 +1366,7 @@ def cmd_protocol(a) -> int:
             if os.path.exists(result_path(cell)):
                 print(f"{a.suite} {variant} seed {seed}: measured already")
                 continue
-            run = os.path.join("runs", os.path.basename(result_path(cell)).rsplit("-", 1)[0])   # the cell, any commit
+            run = os.path.join("runs", cell_name(cell))   # the cell's run, whichever commit trained it
             args = ["train", "--suite", a.suite, "--robot", a.robot, "--variant", variant, "--seed", str(seed),
                     "--demos", str(a.demos), "--preset", a.preset, "--device", a.device, "--actions", a.actions,
                     "--out", run]
@@ -1544,7 +1550,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--batch", type=_positive, default=None, help="planner batch size (default 64)")
     q.add_argument("--unet", type=_unet, default=None, help="planner U-Net channels per level, e.g. 64-128-256 "
                                                               "(default: the preset's)")
-    q.add_argument("--actions", default="delta", choices=ACTIONS,
+    q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS,
                    help="what the planner predicts: delta actions (default) or the tool positions they command")
     q.add_argument("--perception-demos", type=_positive, default=None,
                    help=f"labelled videos per task for depth/layout/motion (default {TrainConfig.perception_demos})")
@@ -1572,7 +1578,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--tasks", type=_positive, default=None)
     q.add_argument("--preset", default="cpu", choices=PRESETS)
     q.add_argument("--unet", type=_unet, default=None, help="planner U-Net channels per level (default: the preset's)")
-    q.add_argument("--actions", default="delta", choices=ACTIONS)
+    q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS)
     q.add_argument("--device", default="cpu")
 
     q = sub.add_parser("table", help="the results table from results/*.json")
