@@ -1218,7 +1218,15 @@ def success_table(result: dict) -> str:
         lines.append(f"| {name} | {100 * s:.0f}% | " + " | ".join(str(n.get(k, "—")) for k in kinds) + f" | {cm} |")
     total = {k: sum(n.get(k, 0) for n in outcomes.values()) if outcomes else "—" for k in kinds}
     lines.append(f"| **mean** | **{100 * result['mean']:.1f}%** | " + " | ".join(str(total[k]) for k in kinds) + " | |")
+    n = result["episodes"] * len(result["tasks"])
+    # rollouts only: the difference of two such means has √2 times this error, and training seeds add their own
+    lines.append(f"\n{n} rollouts; standard error of the mean ±{100 * rollout_stderr(result['mean'], n):.1f} points")
     return "\n".join(lines)
+
+
+def rollout_stderr(p: float, n: int) -> float:
+    """The binomial standard error of a success rate p measured over n rollouts."""
+    return math.sqrt(p * (1 - p) / n)
 
 
 def cmd_eval(a) -> int:

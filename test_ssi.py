@@ -1616,7 +1616,7 @@ def test_ssi_end_to_end_train_and_eval(_ssi_tiny_run):
     assert {"train", "depth", "layout", "motion", "planner", "commit"} <= set(cfg)
     r = _cli(["eval", "--run", "runs/tiny", "--episodes", "1"], _ssi_tiny_run)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "| **mean** |" in r.stdout
+    assert "| **mean** |" in r.stdout and "2 rollouts; standard error of the mean ±" in r.stdout
     res = json.loads((run / "eval-0.json").read_text())
     assert len(res["tasks"]) == 2 and 0.0 <= res["mean"] <= 1.0 and res["episodes"] == 1
     assert all(sum(kinds.values()) == 1 for kinds in res["outcomes"].values()) and "failed: lifted nothing" in r.stdout
@@ -1775,6 +1775,12 @@ def test_ssi_results_table_marks_missing_cells(tmp_path):
                             "actions": "target"}, str(tmp_path))
     assert "-0-t4-d10-" in few and "-target-abc.json" in few
     assert "| dp (4 tasks, target actions) | — | 70.0 (n=1) |" in ssi.results_table(str(tmp_path))
+
+
+def test_ssi_success_table_gives_the_rollout_standard_error():
+    table = ssi.success_table({"tasks": {"a": 0.4, "b": 0.6}, "mean": 0.5, "episodes": 10})
+    assert table.splitlines()[-1] == "20 rollouts; standard error of the mean ±11.2 points"
+    assert ssi.rollout_stderr(0.0, 80) == 0.0 and abs(ssi.rollout_stderr(0.433, 240) - 0.0320) < 1e-4
 
 
 def test_ssi_target_actions_replay_the_expert_and_hold_past_the_end():
