@@ -1140,10 +1140,11 @@ def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig
             action = policy.act(step)
         else:
             action = policy.act(lambda o=obs: perceive(composer, o, phrases, pcfg, g, device, tc.text_backend)[0])
+        action = action.cpu()
         if tc.actions == "target":
-            action = delta_action(action.cpu(), obs["proprio"], env.cfg.pos_scale)
-        outcome.observe(env, action.cpu())
-        obs, _, terminated, truncated, info = env.step(action.cpu())
+            action = delta_action(action, obs["proprio"], env.cfg.pos_scale)
+        outcome.observe(env, action)
+        obs, _, terminated, truncated, info = env.step(action)
         steps += 1
         if terminated or truncated:
             break
