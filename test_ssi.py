@@ -1676,6 +1676,23 @@ def test_ssi_train_unet_flag_is_stored_with_the_run_and_rebuilt(_ssi_tiny_run):
     assert len(model.unet.down) == 2 and ssi.unet_name(model.cfg.down_dims) == "16-32" != ssi.preset_unet("cpu")
 
 
+def test_ssi_rollout_executes_position_targets_as_targets():
+    # a planner that always plans the same position: with target actions the tool goes there and stays; read as
+    # deltas, the same output keeps pushing the tool away
+    env = sim.make_env("spatial", 0, max_steps=30)
+    obs, _ = env.reset(seed=3)
+    goal = obs["proprio"][:3] + torch.tensor([0.08, -0.06, 0.05])
+    model = planner.DAP(ssi.module_configs(ssi.TrainConfig(variant="dp"))["planner"])
+    chunk = torch.zeros(1, model.cfg.horizon, 7)
+    chunk[..., :3], chunk[..., 6] = goal, -1.0
+    model.predict_action = lambda obs, *args, **kwargs: chunk
+    miss = {}
+    for actions in ("target", "delta"):
+        ssi.rollout(env, 0, None, model, ssi.TrainConfig(variant="dp", actions=actions), 3, "cpu")
+        miss[actions] = (env.proprio()[:3] - goal).norm().item()
+    assert miss["target"] < 0.005 < 0.05 < miss["delta"], miss
+
+
 def test_ssi_outcome_tells_a_grasp_from_a_miss():
     env = sim.make_env("spatial", 0, render=False)   # two red cubes: lifting the other one is its own kind
     env.reset(seed=5)
