@@ -963,8 +963,10 @@ def cmd_train(a) -> int:
         if a.perception_steps:
             tc.depth_steps = tc.layout_steps = tc.motion_steps = a.perception_steps
         cfgs = module_configs(tc)
-        if a.unet:   # stored in config.json with the rest of the planner's config, so eval and --resume rebuild it
-            cfgs["planner"] = planner.PlannerConfig(**{**asdict(cfgs["planner"]), "down_dims": a.unet})
+        # stored in config.json with the rest of the planner's config, so eval and --resume rebuild them
+        shape = {k: v for k, v in (("down_dims", a.unet), ("grid", a.grid)) if v}
+        if shape:
+            cfgs["planner"] = planner.PlannerConfig(**{**asdict(cfgs["planner"]), **shape})
     device = torch.device(a.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda: no CUDA device is available here; valid: cpu")
@@ -1190,7 +1192,8 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     return {"suite": tc.suite, "robot": tc.robot, "variant": tc.variant, "seed": tc.seed, "eval_seed": seed,
             "demos": tc.demos, "steps": tc.steps, "preset": tc.preset, "sampler": sampler, "episodes": episodes,
             "n_tasks": len(tasks), "actions": tc.actions,
-            "unet": unet_name(cfgs["planner"].down_dims), "perception": perception_name(tc),
+            "unet": unet_name(cfgs["planner"].down_dims), "grid": cfgs["planner"].grid,
+            "perception": perception_name(tc),
             "tasks": per_task, "outcomes": outcomes, "grasp_xy_cm_median": grasp_cm,
             "mean": mean, "wall_s": round(time.time() - t0, 1), "control_steps": total_steps, "run": run,
             "commit": git_commit(), "train_commit": _run_commit(run),
@@ -1245,10 +1248,11 @@ def cmd_eval(a) -> int:
 # ---------------------------------------------------------------------------------------------------------------
 # Results: one JSON per (suite, variant, training seed, setting, commit) under results/; tables are built from these
 # files only, so the protocol can be completed over several sittings and every cell says how many seeds it holds.
-# The setting (tasks, demos, planner steps, preset, robot, sampler, U-Net, perception budgets, action space) keys
-# both the file name and the table row: budgets and architectures never mix, nor a few tasks' mean with a suite's.
+# The setting (tasks, demos, planner steps, preset, robot, sampler, U-Net, token grid, perception budgets, action
+# space) keys both the file name and the table row: budgets and architectures never mix, nor a few tasks' mean with
+# a suite's.
 
-RESULT_SETTING = ("tasks", "demos", "steps", "preset", "robot", "sampler", "unet", "perception", "actions")
+RESULT_SETTING = ("tasks", "demos", "steps", "preset", "robot", "sampler", "unet", "grid", "perception", "actions")
 
 
 def unet_name(down_dims) -> str:
@@ -1256,8 +1260,12 @@ def unet_name(down_dims) -> str:
     return "-".join(map(str, down_dims))
 
 
+def preset_planner(preset: str) -> planner.PlannerConfig:
+    return planner.PlannerConfig.paper() if preset == "paper" else planner.PlannerConfig.cpu()
+
+
 def preset_unet(preset: str) -> str:
-    return unet_name((planner.PlannerConfig.paper() if preset == "paper" else planner.PlannerConfig.cpu()).down_dims)
+    return unet_name(preset_planner(preset).down_dims)
 
 
 def perception_name(tc: TrainConfig) -> str:
@@ -1269,26 +1277,28 @@ def perception_name(tc: TrainConfig) -> str:
 
 
 def result_setting(result: dict) -> dict:
-    """The result's setting, TrainConfig's defaults (its preset's U-Net, its variant's perception) for the fields
-    it lacks."""
+    """The result's setting, TrainConfig's defaults (its preset's U-Net and token grid, its variant's perception)
+    for the fields it lacks."""
     tc = TrainConfig(**{k: result[k] for k in ("suite", "variant") if k in result})
-    st = {k: result.get(k, getattr(tc, k)) for k in RESULT_SETTING if k not in ("tasks", "unet", "perception")}
+    st = {k: result.get(k, getattr(tc, k)) for k in RESULT_SETTING if k not in ("tasks", "unet", "grid", "perception")}
     return {"tasks": result.get("n_tasks", len(result.get("tasks") or sim.SUITES[tc.suite])), **st,
             "unet": result.get("unet", preset_unet(st["preset"])),
+            "grid": result.get("grid", preset_planner(st["preset"]).grid),
             "perception": result.get("perception", perception_name(tc))}
 
 
 def default_setting(result: dict) -> dict:
-    """The setting of a result of the same suite and variant on TrainConfig's defaults, the U-Net its own
-    preset's (a paper-preset result differs in its preset, not also in the U-Net that comes with it)."""
+    """The setting of a result of the same suite and variant on TrainConfig's defaults, the U-Net and grid its own
+    preset's (a paper-preset result differs in its preset, not also in the U-Net and grid that come with it)."""
     default = result_setting({k: result[k] for k in ("suite", "variant") if k in result})
-    return {**default, "unet": preset_unet(result.get("preset", default["preset"]))}
+    preset = result.get("preset", default["preset"])
+    return {**default, "unet": preset_unet(preset), "grid": preset_planner(preset).grid}
 
 
 def setting_tags(result: dict) -> list[str]:
-    """What sets a result apart from the defaults, e.g. ['10000 steps', '32-64-128 unet']."""
+    """What sets a result apart from the defaults, e.g. ['10000 steps', '32-64-128 unet', '8×8 grid']."""
     st, default = result_setting(result), default_setting(result)
-    return [f"{v} {k}" for k, v in st.items() if v != default[k]]
+    return [f"{v}×{v} grid" if k == "grid" else f"{v} {k}" for k, v in st.items() if v != default[k]]
 
 
 def sampler_tag(sampler: str) -> str:
@@ -1301,11 +1311,12 @@ def cell_name(result: dict) -> str:
     file's name without the commit, and the protocol's run folder."""
     st, default = result_setting(result), default_setting(result)
     unet = "" if st["unet"] == default["unet"] else f"-u{st['unet']}"
+    grid = "" if st["grid"] == default["grid"] else f"-g{st['grid']}"
     budgets = st["perception"] != default["perception"]
     tasks = "" if st["tasks"] == default["tasks"] else f"-t{st['tasks']}"
     actions = "" if st["actions"] == default["actions"] else f"-{st['actions']}"
     return (f"{result['suite']}-{result['variant']}-{result['seed']}{tasks}-d{st['demos']}-s{st['steps']}-"
-            f"{st['preset']}-{st['robot']}{unet}{'-p' + st['perception'] if budgets else ''}{actions}"
+            f"{st['preset']}-{st['robot']}{unet}{grid}{'-p' + st['perception'] if budgets else ''}{actions}"
             f"{sampler_tag(st['sampler'])}")
 
 
@@ -1370,7 +1381,8 @@ def cmd_protocol(a) -> int:
         for seed in a.seeds:
             cell = {"suite": a.suite, "variant": variant, "seed": seed, "demos": a.demos,
                     "steps": a.steps or TrainConfig().steps, "preset": a.preset, "robot": a.robot, "commit": commit,
-                    "unet": unet_name(a.unet) if a.unet else preset_unet(a.preset), "actions": a.actions,
+                    "unet": unet_name(a.unet) if a.unet else preset_unet(a.preset),
+                    "grid": a.grid or preset_planner(a.preset).grid, "actions": a.actions,
                     "n_tasks": len(task_indices(a.suite, a.tasks))}
             if os.path.exists(result_path(cell)):
                 print(f"{a.suite} {variant} seed {seed}: measured already")
@@ -1382,6 +1394,7 @@ def cmd_protocol(a) -> int:
             args += ["--steps", str(a.steps)] if a.steps else []
             args += ["--tasks", str(a.tasks)] if a.tasks else []
             args += ["--unet", unet_name(a.unet)] if a.unet else []
+            args += ["--grid", str(a.grid)] if a.grid else []
             if os.path.exists(os.path.join(run, "config.json")):
                 args = ["train", "--out", run, "--resume", "--device", a.device]
                 args += ["--steps", str(a.steps)] if a.steps else []
@@ -1559,6 +1572,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--batch", type=_positive, default=None, help="planner batch size (default 64)")
     q.add_argument("--unet", type=_unet, default=None, help="planner U-Net channels per level, e.g. 64-128-256 "
                                                               "(default: the preset's)")
+    q.add_argument("--grid", type=_positive, default=None, help="the planner's n×n spatial tokens per view and "
+                                                                 "modality (default: the preset's, cpu 4, paper 8)")
     q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS,
                    help="what the planner predicts: delta actions (default) or the tool positions they command")
     q.add_argument("--perception-demos", type=_positive, default=None,
@@ -1587,6 +1602,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--tasks", type=_positive, default=None)
     q.add_argument("--preset", default="cpu", choices=PRESETS)
     q.add_argument("--unet", type=_unet, default=None, help="planner U-Net channels per level (default: the preset's)")
+    q.add_argument("--grid", type=_positive, default=None, help="planner tokens per view side (default: the preset's)")
     q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS)
     q.add_argument("--device", default="cpu")
 

@@ -1595,6 +1595,7 @@ def test_ssi_recollected_demonstrations_get_a_new_perception_folder(tmp_path):
     (["eval", "--run", "runs/missing", "--sampler", "euler9"], "'euler9'"),
     (["train", "--unet", "64-x"], "'64-x'"),
     (["train", "--unet", "60-120"], "(60, 120)"),
+    (["train", "--grid", "3"], "grid 3"),
 ])
 def test_ssi_cli_bad_input_is_one_line_exit_2(args, needle, tmp_path):
     r = _cli(args, tmp_path, timeout=120)
@@ -1664,13 +1665,13 @@ def test_ssi_resume_continues_where_it_stopped(_ssi_tiny_run):
     assert steps == [0, 19, 29]              # logged every 50 steps and at the end; nothing was redone
 
 
-def test_ssi_train_unet_flag_is_stored_with_the_run_and_rebuilt(_ssi_tiny_run):
-    r = _cli(["train", *TINY, "--variant", "dp", "--steps", "5", "--unet", "16-32", "--out", "runs/tiny-u"],
-             _ssi_tiny_run)
+def test_ssi_train_unet_and_grid_flags_are_stored_with_the_run_and_rebuilt(_ssi_tiny_run):
+    r = _cli(["train", *TINY, "--variant", "dp", "--steps", "5", "--unet", "16-32", "--grid", "8",
+              "--out", "runs/tiny-u"], _ssi_tiny_run)
     assert r.returncode == 0, r.stderr[-3000:]
     run = str(_ssi_tiny_run / "runs" / "tiny-u")
     _, cfgs = ssi.load_config(run)
-    assert cfgs["planner"].down_dims == (16, 32)
+    assert cfgs["planner"].down_dims == (16, 32) and cfgs["planner"].grid == 8 != ssi.preset_planner("cpu").grid
     model = planner.DAP(cfgs["planner"])
     model.load_state_dict(ssi.load_file(os.path.join(run, "planner.pt")))   # as eval loads it
     assert len(model.unet.down) == 2 and ssi.unet_name(model.cfg.down_dims) == "16-32" != ssi.preset_unet("cpu")
@@ -1766,6 +1767,9 @@ def test_ssi_results_table_marks_missing_cells(tmp_path):
     assert "| ssi | 70.0 (n=1) | 83.3 ± 5.8 (n=3) |" in table               # seed 0 re-evaluated: counted once
     assert "| ssi (100 steps) | — | 10.0 (n=1) |" in table                 # another budget: its own row
     assert f"| ssi ({unet}-128 unet) | — | 40.0 (n=1) |" in table and f"-u{unet}-128-" in old   # another U-Net too
+    grid = ssi.write_result({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.3, "grid": 8},
+                            str(tmp_path))
+    assert "| dp (8×8 grid) | — | 30.0 (n=1) |" in ssi.results_table(str(tmp_path)) and "-g8-" in grid
     assert "| dp | — | 50.0 (n=1) |" in table
     # perception trained on other budgets: its own row and file; dp reads no SSI, so it has none to differ in
     budgets = "depth500-layout250-motion700"
