@@ -295,14 +295,17 @@ class TrainConfig:
         return f"ddim{self.ddim_steps}"
 
 
+def preset_planner(preset: str, **overrides) -> planner.PlannerConfig:
+    return (planner.PlannerConfig.paper if preset == "paper" else planner.PlannerConfig.cpu)(**overrides)
+
+
 def module_configs(tc: TrainConfig) -> dict:
     paper = tc.preset == "paper"
     dcfg = depth.DepthConfig.paper() if paper else depth.DepthConfig.cpu()
     lcfg = layout.LayoutConfig.paper() if paper else layout.LayoutConfig.cpu()
     mcfg = motion.MotionConfig.paper() if paper else motion.MotionConfig.cpu()
-    make = planner.PlannerConfig.paper if paper else planner.PlannerConfig.cpu
-    pcfg = make(proprio_dim=sim.PROPRIO_DIM, depth_channels=dcfg.feat_dim, text_dim=TEXT_DIM,
-                **VARIANT_INPUTS[tc.variant])
+    pcfg = preset_planner(tc.preset, proprio_dim=sim.PROPRIO_DIM, depth_channels=dcfg.feat_dim, text_dim=TEXT_DIM,
+                          **VARIANT_INPUTS[tc.variant])
     return {"depth": dcfg, "layout": lcfg, "motion": mcfg, "planner": pcfg}
 
 
@@ -1260,10 +1263,6 @@ def unet_name(down_dims) -> str:
     return "-".join(map(str, down_dims))
 
 
-def preset_planner(preset: str) -> planner.PlannerConfig:
-    return planner.PlannerConfig.paper() if preset == "paper" else planner.PlannerConfig.cpu()
-
-
 def preset_unet(preset: str) -> str:
     return unet_name(preset_planner(preset).down_dims)
 
@@ -1433,10 +1432,10 @@ def cmd_bench(a) -> int:
     cfgs = module_configs(TrainConfig())
     if a.planner or every:
         for preset in ("paper", "cpu"):
-            make = planner.PlannerConfig.paper if preset == "paper" else planner.PlannerConfig.cpu
             feat = (depth.DepthConfig.paper() if preset == "paper" else depth.DepthConfig.cpu()).feat_dim
             # one repeat of the paper preset: a DDPM-100 chunk alone takes seconds on this CPU
-            r = planner.bench(make(proprio_dim=sim.PROPRIO_DIM, depth_channels=feat), repeats=1 if preset == "paper" else 5)
+            r = planner.bench(preset_planner(preset, proprio_dim=sim.PROPRIO_DIM, depth_channels=feat),
+                              repeats=1 if preset == "paper" else 5)
             print(f"planner {preset}: {r['params'] / 1e6:.2f} M params, {r['train_samples_per_s']:.0f} train samples/s "
                   f"(batch 64), chunk {r['chunk_ms_ddim16']:.1f} ms DDIM-16, {r['chunk_ms_ddpm100']:.1f} ms DDPM-100")
             prefix = "planner_" if preset == "cpu" else "planner_paper_"
