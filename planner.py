@@ -16,12 +16,12 @@ Two halves:
 Public API
     PlannerConfig.paper(**overrides) / PlannerConfig.cpu(**overrides); VARIANTS (switch sets for the experiments)
     DAP(cfg): set_normalizer(actions, proprio, text), encode(obs) -> s_t, compute_loss(obs, actions) -> loss,
-              predict_action(obs, num_steps=16, method="ddim", generator=None) -> (B, H, 7) in real units
+              predict_action(obs, num_steps=16, method="ddpm", generator=None) -> (B, H, 7) in real units
     NoiseScheduler(num_train_steps=100): alphas_cumprod, add_noise(x0, noise, t), sample(eps_fn, x_T, num_steps, ...)
     ConditionalUnet1D(action_dim, cond_dim, down_dims, kernel_size, step_embed_dim): forward(x, t, cond) -> eps;
         films(t, cond) + denoise(x, films) split it for samplers (FiLM depends on t and the condition only)
     EMA(model), make_optimizer(model, total_steps) -> (AdamW, LambdaLR), train_step(model, ema, opt, sched, obs, actions)
-    Policy(model, num_steps=16, method="ddim"): reset(), act(obs_step) -> (7,) action
+    Policy(model, num_steps=16, method="ddpm"): reset(), act(obs_step) -> (7,) action
     bench(cfg, batch=64, repeats=5) -> dict(params, train_samples_per_s, chunk_ms_ddim16, chunk_ms_ddpm100, threads)
     traced(module, method, *inputs) -> module.<method> as a TorchScript trace, made once per input signature
 
@@ -123,6 +123,10 @@ class PlannerConfig:
                                              # 38.5% to 12.0% at 10,000 steps: success first
             step_embed_dim=64,
             warmup=100,                      # short runs (a few thousand steps) cannot spend 500 on warm-up
+            n_action_steps=12,               # 8 (Diffusion Policy's) → 12 of each 16-action chunk: with DDPM-16
+                                             # plans, ssi 73.3 → 84.2% and motion+depth 70.4 → 76.7% of 240
+                                             # rollouts (ssi.py's 4-task cells); each plan is a new random draw,
+                                             # and fewer plans switch between draws less often
         ), overrides)
 
     @classmethod
@@ -531,7 +535,7 @@ class DAP(nn.Module):
         return F.mse_loss(self.unet(self.scheduler.add_noise(x0, noise, t), t, s), noise)
 
     @torch.no_grad()
-    def predict_action(self, obs: dict, num_steps: int = 16, method: str = "ddim",
+    def predict_action(self, obs: dict, num_steps: int = 16, method: str = "ddpm",
                        generator: torch.Generator | None = None) -> torch.Tensor:
         """Sample a chunk (B, H, action_dim) in real units."""
         self.check_obs(obs)
@@ -652,9 +656,11 @@ def train_step(model: nn.Module, ema: EMA | None, opt: torch.optim.Optimizer, sc
 class Policy:
     """Rollout wrapper (LeRobot's scheme): keeps the last To observations (the first one duplicated at reset) and
     a queue of actions; when the queue is empty it samples a chunk and queues pred[To−1 : To−1+n_action_steps].
-    n_action_steps overrides the config's (it shapes no weights): fewer executed actions replan more often."""
+    n_action_steps overrides the config's (it shapes no weights): fewer executed actions replan more often.
+    Stochastic DDPM over 16 steps by default: in ssi.py's simulator it succeeded in 73.3% of 240 rollouts where
+    deterministic DDIM-16 (the paper's robot setting) made 53.3%, the same weights, at the same cost."""
 
-    def __init__(self, model: DAP, num_steps: int = 16, method: str = "ddim", generator: torch.Generator | None = None,
+    def __init__(self, model: DAP, num_steps: int = 16, method: str = "ddpm", generator: torch.Generator | None = None,
                  n_action_steps: int | None = None):
         self.model, self.num_steps, self.method, self.generator = model.eval(), num_steps, method, generator
         c = model.cfg

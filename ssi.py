@@ -280,19 +280,17 @@ class TrainConfig:
                                     # delta from the measured pose as each is executed (Diffusion Policy's position
                                     # control, which it found better than velocity control)
     shift: float = 4 / 128          # planner augmentation: ±4 px at 128², the same on RGB, D, B and T
-    ddim_steps: int = 16            # rollouts sample with DDIM-16 (the paper's robot setting); eval --sampler ddpm100
-                                    # is the paper's simulation setting
+    sampler: str = "ddpm16"         # rollouts sample with stochastic DDPM over 16 of the 100 steps: on the same
+                                    # 4-task weights, of 240 rollouts, ssi 73.3% and dp 82.5% where DDIM-16 (the
+                                    # paper's robot setting) made 53.3% and 48.8%; DDIM-100 was no better (the
+                                    # noise, not the step count), DDPM-100 (its simulation setting) ssi 76.2% at
+                                    # 2.7× the time
     checkpoint_every: int = 500
     text_backend: str = "hash"
 
     def __post_init__(self):
         if self.motion_steps is None:
             self.motion_steps = MOTION_STEPS[self.suite]
-
-    @property
-    def sampler(self) -> str:
-        """The rollouts' default sampler, as eval --sampler spells it."""
-        return f"ddim{self.ddim_steps}"
 
 
 def preset_planner(preset: str, **overrides) -> planner.PlannerConfig:
@@ -321,6 +319,8 @@ def load_config(run: str) -> tuple[TrainConfig, dict]:
     try:
         with open(path) as f:
             doc = json.load(f)
+        # runs trained before the sampler was a setting stored DDIM's step count; they sample as any run now
+        doc["train"].pop("ddim_steps", None)
         tc = TrainConfig(**doc["train"])
         return tc, {"depth": depth.DepthConfig(**doc["depth"]), "layout": layout.LayoutConfig(**doc["layout"]),
                     "motion": motion.MotionConfig(**doc["motion"]), "planner": planner.PlannerConfig(**doc["planner"])}
@@ -1127,14 +1127,14 @@ class Outcome:
 
 
 def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig, seed: int, device,
-            video: str | None = None, sampler: str = "ddim16", action_steps: int | None = None
+            video: str | None = None, sampler: str | None = None, action_steps: int | None = None
             ) -> tuple[bool, int, Outcome]:
-    """One episode; returns (success, control steps, what it did). action_steps: actions executed per predicted
-    chunk (default the planner config's)."""
+    """One episode; returns (success, control steps, what it did). sampler: e.g. "ddim16" (default the run's);
+    action_steps: actions executed per predicted chunk (default the planner config's)."""
     obs, info = env.reset(seed=seed)
     outcome = Outcome(env)
     g = torch.Generator().manual_seed(seed)
-    method, n_steps = parse_sampler(sampler)
+    method, n_steps = parse_sampler(sampler or tc.sampler)
     policy = planner.Policy(model, num_steps=n_steps, method=method,
                             generator=torch.Generator(device=device).manual_seed(seed), n_action_steps=action_steps)
     phrases = task_phrases(tc.suite, task)
@@ -1268,6 +1268,7 @@ def cmd_eval(a) -> int:
 RESULT_SETTING = ("tasks", "demos", "steps", "preset", "robot", "sampler", "unet", "grid", "action_steps", "perception",
                   "actions")
 PRESET_FIELDS = ("unet", "grid", "action_steps")   # what a result lacking them had: its preset's
+BEFORE_FIELDS = {"sampler": "ddim16", "action_steps": 8}   # what results lacking them ran, unlike today's defaults
 
 
 def unet_name(down_dims) -> str:
@@ -1289,21 +1290,22 @@ def perception_name(tc: TrainConfig) -> str:
     return f"depth{tc.depth_steps}-layout{tc.layout_steps}-motion{tc.motion_steps}"
 
 
-def result_setting(result: dict) -> dict:
-    """The result's setting, TrainConfig's defaults (its preset's U-Net, token grid and actions per chunk, its
-    variant's perception) for the fields it lacks."""
+def result_setting(result: dict, before: dict = BEFORE_FIELDS) -> dict:
+    """The result's setting; for the fields it lacks, what `before` says earlier code ran, else TrainConfig's
+    defaults (its preset's U-Net, token grid and actions per chunk, its variant's perception)."""
     tc = TrainConfig(**{k: result[k] for k in ("suite", "variant") if k in result})
-    st = {k: result.get(k, getattr(tc, k)) for k in RESULT_SETTING if k not in ("tasks", "perception", *PRESET_FIELDS)}
+    st = {k: result.get(k, before.get(k, getattr(tc, k))) for k in RESULT_SETTING
+          if k not in ("tasks", "perception", *PRESET_FIELDS)}
     preset = preset_fields(st["preset"])
     return {"tasks": result.get("n_tasks", len(result.get("tasks") or sim.SUITES[tc.suite])), **st,
-            **{k: result.get(k, preset[k]) for k in PRESET_FIELDS},
+            **{k: result.get(k, before.get(k, preset[k])) for k in PRESET_FIELDS},
             "perception": result.get("perception", perception_name(tc))}
 
 
 def default_setting(result: dict) -> dict:
     """The setting of a result of the same suite and variant on TrainConfig's defaults, the U-Net, grid and actions
     per chunk its own preset's (a paper-preset result differs in its preset, not also in what comes with it)."""
-    default = result_setting({k: result[k] for k in ("suite", "variant") if k in result})
+    default = result_setting({k: result[k] for k in ("suite", "variant") if k in result}, before={})
     return {**default, **preset_fields(result.get("preset", default["preset"]))}
 
 
@@ -1480,7 +1482,8 @@ def cmd_bench(a) -> int:
 @torch.no_grad()
 def chunk_ms(cfgs: dict, threads: int, repeats: int = 20) -> float:
     """What a plan waits for in a rollout: perceive() on its newest frame (planner.Policy perceives the older
-    frames it reads as they arrive), then one DDIM-16 sample."""
+    frames it reads as they arrive), then one DDIM-16 sample (the issue's figure; eval's DDPM-16 makes the same
+    16 U-Net passes)."""
     torch.set_num_threads(threads)
     tc = TrainConfig()
     composer = PerceptionComposer(depth.DepthNet(cfgs["depth"]), layout.Localiser(cfgs["layout"]),
@@ -1495,7 +1498,7 @@ def chunk_ms(cfgs: dict, threads: int, repeats: int = 20) -> float:
     for _ in range(repeats + 2):
         t0 = time.perf_counter()
         steps = older + [perceive(composer, obs, phrases, model.cfg, g, "cpu")[0]]
-        model.predict_action({k: torch.stack([s[k] for s in steps])[None] for k in steps[0]}, tc.ddim_steps, "ddim")
+        model.predict_action({k: torch.stack([s[k] for s in steps])[None] for k in steps[0]}, 16, "ddim")
         times.append(1000 * (time.perf_counter() - t0))
     return sorted(times[2:])[len(times[2:]) // 2]
 
@@ -1607,9 +1610,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=_nonneg, default=0)
     q.add_argument("--video", action="store_true", help="write MP4s with the SSI drawn over the frames")
     q.add_argument("--sampler", type=_sampler, default=None,
-                   help="ddim<N> or ddpm<N> (default ddim16; the paper's simulation runs use ddpm100)")
+                   help="ddim<N> or ddpm<N> (default ddpm16; ddim16 is the paper's robot setting, ddpm100 "
+                        "its simulation one)")
     q.add_argument("--action-steps", type=_positive, default=None,
-                   help="actions executed per predicted chunk before the next plan (default the run's, 8)")
+                   help="actions executed per predicted chunk before the next plan (default the run's: 12 in "
+                        "the cpu preset, 8 in the paper's and in cpu runs trained before stop 21)")
     q.add_argument("--device", default="cpu")
     q.add_argument("--results", default="results", help="where the result JSON goes")
 

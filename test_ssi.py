@@ -1173,7 +1173,7 @@ def test_planner_switched_off_modality_has_no_parameters():
 def test_planner_presets():
     paper, cpu = planner.PlannerConfig.paper(), planner.PlannerConfig.cpu(proprio_dim=17)
     assert (paper.image_size, paper.grid, paper.width, paper.layers, paper.num_train_steps) == (128, 8, 128, 7, 100)
-    assert (cpu.views, cpu.n_obs_steps, cpu.horizon, cpu.n_action_steps, cpu.action_dim) == (2, 2, 16, 8, 7)
+    assert (cpu.views, cpu.n_obs_steps, cpu.horizon, cpu.n_action_steps, cpu.action_dim) == (2, 2, 16, 12, 7)
     assert cpu.proprio_dim == 17 and cpu.ema_power == 0.75 and cpu.ema_max == 0.9999
     with pytest.raises(ValueError, match="unknown PlannerConfig field"):
         planner.PlannerConfig.cpu(widht=3)
@@ -1625,13 +1625,19 @@ def test_ssi_end_to_end_train_and_eval(_ssi_tiny_run):
     assert "| **mean** |" in r.stdout and "2 rollouts; standard error of the mean ±" in r.stdout
     res = json.loads((run / "eval-0.json").read_text())
     assert len(res["tasks"]) == 2 and 0.0 <= res["mean"] <= 1.0 and res["episodes"] == 1
+    assert res["sampler"] == ssi.TrainConfig().sampler == "ddpm16"
+    # a run trained before the sampler was a setting (its config stored DDIM's step count) loads and samples so too
+    legacy = _ssi_tiny_run / "legacy"
+    legacy.mkdir()
+    (legacy / "config.json").write_text(json.dumps({**cfg, "train": {**cfg["train"], "ddim_steps": 16}}))
+    assert ssi.load_config(str(legacy))[0].sampler == "ddpm16"
     assert all(sum(kinds.values()) == 1 for kinds in res["outcomes"].values()) and "failed: lifted nothing" in r.stdout
     assert any(f.startswith("goal-ssi-0-") for f in os.listdir(_ssi_tiny_run / "results"))
     # fewer actions executed per chunk: its own eval file and result cell; the default eval's files are kept
     r = _cli(["eval", "--run", "runs/tiny", "--episodes", "1", "--action-steps", "4"], _ssi_tiny_run)
     assert r.returncode == 0, r.stderr[-3000:]
     assert json.loads((run / "eval-0-a4.json").read_text())["action_steps"] == 4
-    assert json.loads((run / "eval-0.json").read_text())["action_steps"] == 8
+    assert json.loads((run / "eval-0.json").read_text())["action_steps"] == 12   # the cpu preset's
     assert any(f.startswith("goal-ssi-0-") and "-a4-" in f for f in os.listdir(_ssi_tiny_run / "results"))
     r = _cli(["eval", "--run", "runs/tiny", "--episodes", "1", "--action-steps", "16"], _ssi_tiny_run)
     lines = r.stderr.strip().splitlines()
@@ -1766,56 +1772,60 @@ def test_ssi_ddp_smoke_two_gloo_processes(_ssi_tiny_run):
 
 
 def test_ssi_results_table_marks_missing_cells(tmp_path):
+    # results as eval writes them today: with their sampler and actions per chunk
+    today = {"sampler": ssi.TrainConfig().sampler, "action_steps": ssi.preset_fields("cpu")["action_steps"]}
+
+    def put(result: dict) -> str:
+        return ssi.write_result({**today, **result}, str(tmp_path))
+
     for variant, seed, mean in (("ssi", 0, 0.9), ("ssi", 1, 0.8), ("dp", 0, 0.5)):
-        ssi.write_result({"suite": "goal", "variant": variant, "seed": seed, "commit": "abc", "mean": mean},
-                         str(tmp_path))
-    ssi.write_result({"suite": "spatial", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.7}, str(tmp_path))
-    ssi.write_result({"suite": "goal", "variant": "ssi", "seed": 0, "commit": "def", "mean": 0.9}, str(tmp_path))
-    ssi.write_result({"suite": "goal", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.1, "steps": 100},
-                     str(tmp_path))
+        put({"suite": "goal", "variant": variant, "seed": seed, "commit": "abc", "mean": mean})
+    put({"suite": "spatial", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.7})
+    put({"suite": "goal", "variant": "ssi", "seed": 0, "commit": "def", "mean": 0.9})
+    put({"suite": "goal", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.1, "steps": 100})
     unet = ssi.preset_fields("cpu")["unet"]
-    old = ssi.write_result({"suite": "goal", "variant": "ssi", "seed": 1, "commit": "abc", "mean": 0.4,
-                            "unet": unet + "-128"}, str(tmp_path))
-    ssi.write_result({"suite": "goal", "variant": "ssi", "seed": 2, "commit": "abc", "mean": 0.8, "unet": unet},
-                     str(tmp_path))
+    old = put({"suite": "goal", "variant": "ssi", "seed": 1, "commit": "abc", "mean": 0.4, "unet": unet + "-128"})
+    put({"suite": "goal", "variant": "ssi", "seed": 2, "commit": "abc", "mean": 0.8, "unet": unet})
     table = ssi.results_table(str(tmp_path))
     assert "| ssi | 70.0 (n=1) | 83.3 ± 5.8 (n=3) |" in table               # seed 0 re-evaluated: counted once
     assert "| ssi (100 steps) | — | 10.0 (n=1) |" in table                 # another budget: its own row
     assert f"| ssi ({unet}-128 unet) | — | 40.0 (n=1) |" in table and f"-u{unet}-128-" in old   # another U-Net too
-    grid = ssi.write_result({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.3, "grid": 8},
-                            str(tmp_path))
+    grid = put({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.3, "grid": 8})
     assert "| dp (8×8 grid) | — | 30.0 (n=1) |" in ssi.results_table(str(tmp_path)) and "-g8-" in grid
-    fewer = ssi.write_result({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.2,
-                              "action_steps": 4}, str(tmp_path))
+    fewer = put({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.2, "action_steps": 4})
     assert "| dp (4 actions per chunk) | — | 20.0 (n=1) |" in ssi.results_table(str(tmp_path)) and "-a4-" in fewer
-    assert "-a8" not in ssi.write_result({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.5,
-                                          "action_steps": 8}, str(tmp_path))   # the preset's: the default row
+    twelve = put({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.5, "action_steps": 12})
+    assert "-a12" not in twelve   # the preset's: the default row
     assert "| dp | — | 50.0 (n=1) |" in table
     # perception trained on other budgets: its own row and file; dp reads no SSI, so it has none to differ in
     budgets = "depth500-layout250-motion700"
-    path = ssi.write_result({"suite": "spatial", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.6,
-                             "perception": budgets}, str(tmp_path))
+    path = put({"suite": "spatial", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.6, "perception": budgets})
     assert f"-p{budgets}-abc.json" in path and budgets != ssi.perception_name(ssi.TrainConfig())
     assert ssi.perception_name(ssi.TrainConfig(variant="dp")) == "none"
     # the long suite's default ICMP budget is its own: a long result on it is the default row, not a tagged one
     long_default = ssi.perception_name(ssi.TrainConfig(suite="long"))
     assert long_default != ssi.perception_name(ssi.TrainConfig()) and "motion14000" in long_default
-    result = {"suite": "long", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.5, "perception": long_default}
+    result = {"suite": "long", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.5, "perception": long_default,
+              **today}
     assert ssi.result_path(result).endswith("-panda-abc.json") and ssi.setting_tags(result) == []
     table = ssi.results_table(str(tmp_path))
     assert f"| ssi ({budgets} perception) | 60.0 (n=1) | — |" in table and "| ssi | 70.0 (n=1) |" in table
     # re-evaluations on a fresh clone (every file the same mtime): the newest recorded time wins, not the name
     for commit, finished, mean in (("zz9", "2026-01-02T00:00:00Z", 0.3), ("aa1", "2026-01-03T00:00:00Z", 0.2)):
-        ssi.write_result({"suite": "goal", "variant": "dp", "seed": 0, "commit": commit, "mean": mean,
-                          "finished": finished}, str(tmp_path))
+        put({"suite": "goal", "variant": "dp", "seed": 0, "commit": commit, "mean": mean, "finished": finished})
     for f in tmp_path.iterdir():
         os.utime(f, (1e9, 1e9))
     assert "| dp | — | 20.0 (n=1) |" in ssi.results_table(str(tmp_path))
     # a mean over the first few tasks, or of a planner predicting position targets, is a row of its own
-    few = ssi.write_result({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.7, "n_tasks": 4,
-                            "actions": "target"}, str(tmp_path))
+    few = put({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.7, "n_tasks": 4,
+               "actions": "target"})
     assert "-0-t4-d10-" in few and "-target-abc.json" in few
     assert "| dp (4 tasks, target actions) | — | 70.0 (n=1) |" in ssi.results_table(str(tmp_path))
+    # results written before eval recorded its sampler and actions per chunk ran DDIM-16 and 8, then the defaults
+    before = ssi.write_result({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.6},
+                              str(tmp_path))
+    assert "-ddim16-a8-" in before
+    assert "| dp (ddim16 sampler, 8 actions per chunk) | — | 60.0 (n=1) |" in ssi.results_table(str(tmp_path))
 
 
 def test_ssi_success_table_gives_the_rollout_standard_error():
