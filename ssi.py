@@ -1401,10 +1401,13 @@ def cmd_protocol(a) -> int:
     commit, preset = git_commit(), preset_fields(a.preset)
     for variant in a.variants:
         for seed in a.seeds:
+            # the result its eval will write: with today's sampler and actions per chunk (a cell without them
+            # would read as BEFORE_FIELDS, another cell)
             cell = {"suite": a.suite, "variant": variant, "seed": seed, "demos": a.demos,
                     "steps": a.steps or TrainConfig().steps, "preset": a.preset, "robot": a.robot, "commit": commit,
                     "unet": unet_name(a.unet) if a.unet else preset["unet"],
-                    "grid": a.grid or preset["grid"], "actions": a.actions,
+                    "grid": a.grid or preset["grid"], "action_steps": preset["action_steps"],
+                    "sampler": TrainConfig().sampler, "actions": a.actions,
                     "n_tasks": len(task_indices(a.suite, a.tasks))}
             if os.path.exists(result_path(cell)):
                 print(f"{a.suite} {variant} seed {seed}: measured already")
