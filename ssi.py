@@ -1251,7 +1251,7 @@ def cmd_eval(a) -> int:
     result = evaluate(a.run, a.episodes, a.seed, torch.device(a.device), a.video, a.sampler, a.action_steps)
     print(success_table(result))
     # another sampler's or action steps': its own file
-    base = os.path.join(a.run, f"eval-{a.seed}{sampler_tag(result['sampler'])}{action_steps_tag(result)}")
+    base = os.path.join(a.run, f"eval-{a.seed}{eval_tags(result)}")
     atomic_write_text(json.dumps(result, indent=1) + "\n", base + ".json")
     atomic_write_text("task,success\n" + "".join(f"{k},{v}\n" for k, v in result["tasks"].items()), base + ".csv")
     print(f"wrote {base}.json, {base}.csv and {write_result(result, a.results)}")
@@ -1317,15 +1317,13 @@ def setting_tags(result: dict) -> list[str]:
     return [name.get(k, "{v} " + k).format(v=v) for k, v in st.items() if v != default[k]]
 
 
-def sampler_tag(sampler: str) -> str:
-    """'' for the default sampler (file names of earlier results stay valid), '-ddpm100' for another."""
-    return "" if sampler == TrainConfig().sampler else f"-{sampler}"
-
-
-def action_steps_tag(result: dict) -> str:
-    """'' for the preset's actions executed per chunk, '-a4' for 4."""
+def eval_tags(result: dict) -> str:
+    """'' for the default sampler and actions executed per chunk (file names of earlier results stay valid), else
+    e.g. '-ddim16', '-a8' or '-ddpm100-a4': the suffix of both the run's eval files and the result's file."""
     st, default = result_setting(result), default_setting(result)
-    return "" if st["action_steps"] == default["action_steps"] else f"-a{st['action_steps']}"
+    sampler = "" if st["sampler"] == default["sampler"] else f"-{st['sampler']}"
+    steps = "" if st["action_steps"] == default["action_steps"] else f"-a{st['action_steps']}"
+    return sampler + steps
 
 
 def cell_name(result: dict) -> str:
@@ -1339,7 +1337,7 @@ def cell_name(result: dict) -> str:
     actions = "" if st["actions"] == default["actions"] else f"-{st['actions']}"
     return (f"{result['suite']}-{result['variant']}-{result['seed']}{tasks}-d{st['demos']}-s{st['steps']}-"
             f"{st['preset']}-{st['robot']}{unet}{grid}{'-p' + st['perception'] if budgets else ''}{actions}"
-            f"{sampler_tag(st['sampler'])}{action_steps_tag(result)}")
+            + eval_tags(result))
 
 
 def result_path(result: dict, folder: str = "results") -> str:

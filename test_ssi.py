@@ -1698,6 +1698,20 @@ def test_ssi_train_unet_and_grid_flags_are_stored_with_the_run_and_rebuilt(_ssi_
     assert ssi.unet_name(model.cfg.down_dims) == "16-32" != ssi.preset_fields("cpu")["unet"]
 
 
+def test_ssi_protocol_skips_a_cell_eval_has_measured(_ssi_tiny_run):
+    # the result eval writes is the one protocol looks for: with another name protocol would train the cell again
+    r = _cli(["train", *TINY, "--variant", "dp", "--steps", "5", "--out", "runs/tiny-dp"], _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    r = _cli(["eval", "--run", "runs/tiny-dp", "--episodes", "1"], _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    runs = set(os.listdir(_ssi_tiny_run / "runs"))
+    r = _cli(["protocol", "--suite", "goal", "--tasks", "2", "--demos", "2", "--variants", "dp", "--seeds", "0",
+              "--steps", "5", "--episodes", "1"], _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "goal dp seed 0: measured already" in r.stdout and set(os.listdir(_ssi_tiny_run / "runs")) == runs
+    assert "| dp (2 tasks, 2 demos, 5 steps) |" in r.stdout
+
+
 def test_ssi_rollout_executes_position_targets_as_targets():
     # a planner that always plans the same position: with target actions the tool goes there and stays; read as
     # deltas, the same output keeps pushing the tool away
