@@ -1309,12 +1309,12 @@ def default_setting(result: dict) -> dict:
     return {**default, **preset_fields(result.get("preset", default["preset"]))}
 
 
-def setting_tags(result: dict) -> list[str]:
-    """What sets a result apart from the defaults, e.g. ['10000 steps', '32-64-128 unet', '8×8 grid',
-    '4 actions per chunk']."""
+def setting_tags(result: dict) -> dict[str, str]:
+    """What sets a result apart from the defaults, by field, e.g. {'steps': '10000 steps', 'unet': '32-64-128 unet',
+    'grid': '8×8 grid', 'action_steps': '4 actions per chunk'}."""
     st, default = result_setting(result), default_setting(result)
     name = {"grid": "{v}×{v} grid", "action_steps": "{v} actions per chunk"}
-    return [name.get(k, "{v} " + k).format(v=v) for k, v in st.items() if v != default[k]]
+    return {k: name.get(k, "{v} " + k).format(v=v) for k, v in st.items() if v != default[k]}
 
 
 def eval_tags(result: dict) -> str:
@@ -1351,36 +1351,38 @@ def write_result(result: dict, folder: str = "results") -> str:
 
 
 def results_table(folder: str = "results") -> str:
-    """Mean ± sd over training seeds per (variant, setting) row and suite. A setting other than the defaults gets
-    its own row; a seed evaluated twice counts once (its newest result, by the time it records: a fresh clone gives
-    every file the same mtime)."""
-    by_seed: dict[tuple[str, str], dict[int, float]] = {}
+    """Mean ± sd over training seeds per (setting, variant) row and suite, the rows of one setting side by side.
+    A setting other than the defaults gets its own rows; the perception budgets an SSI planner read are named with
+    its variant (dp reads none, and would otherwise never share a setting with ssi). A seed evaluated twice counts
+    once (its newest result, by the time it records: a fresh clone gives every file the same mtime)."""
+    by_seed: dict[tuple[str, str, str], dict[int, float]] = {}
     files = [f for f in os.listdir(folder) if f.endswith(".json")] if os.path.isdir(folder) else []
     results = []
     for f in files:
         with open(os.path.join(folder, f)) as fh:
             results.append((json.load(fh), os.path.getmtime(os.path.join(folder, f)), f))
     for r, _, _ in sorted(results, key=lambda x: (x[0].get("finished", ""), x[1], x[2])):
-        setting = setting_tags(r)
-        row = r["variant"] + (f" ({', '.join(setting)})" if setting else "")
-        by_seed.setdefault((row, r["suite"]), {})[r.get("seed", 0)] = 100 * r["mean"]
-    rows = {k: list(v.values()) for k, v in by_seed.items()}
-    suites = [s for s in sim.SUITES if any(k[1] == s for k in rows)]
+        tags = setting_tags(r)
+        perception = tags.pop("perception", None)
+        variant = r["variant"] + (f" ({perception})" if perception else "")
+        by_seed.setdefault((", ".join(tags.values()), variant, r["suite"]), {})[r.get("seed", 0)] = 100 * r["mean"]
+    suites = [s for s in sim.SUITES if any(k[2] == s for k in by_seed)]
     if not suites:
         return f"no results in {folder}/ yet: run python ssi.py protocol"
-    lines = ["| variant | " + " | ".join(suites) + " |", "|---|" + "---|" * len(suites)]
+    lines = ["| setting | variant | " + " | ".join(suites) + " |", "|---|---|" + "---|" * len(suites)]
     order = {v: i for i, v in enumerate(VARIANTS)}
-    for v in sorted({k[0] for k in rows}, key=lambda r: (order.get(r.split(" ")[0], len(order)), r)):
+    for setting, v in sorted({k[:2] for k in by_seed}, key=lambda k: (k[0] != "", k[0],
+                                                                        order.get(k[1].split(" ")[0]), k[1])):
         cells = []
         for s in suites:
-            xs = rows.get((v, s))
+            xs = list(by_seed.get((setting, v, s), {}).values())
             if not xs:
                 cells.append("—")
             else:
                 m = sum(xs) / len(xs)
                 sd = (sum((x - m) ** 2 for x in xs) / max(1, len(xs) - 1)) ** 0.5
                 cells.append(f"{m:.1f} ± {sd:.1f} (n={len(xs)})" if len(xs) > 1 else f"{m:.1f} (n=1)")
-        lines.append(f"| {v} | " + " | ".join(cells) + " |")
+        lines.append(f"| {setting or 'defaults'} | {v} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
