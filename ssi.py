@@ -1372,7 +1372,8 @@ def results_table(folder: str = "results") -> str:
     lines = ["| setting | variant | " + " | ".join(suites) + " |", "|---|---|" + "---|" * len(suites)]
     order = {v: i for i, v in enumerate(VARIANTS)}
     for setting, v in sorted({k[:2] for k in by_seed}, key=lambda k: (k[0] != "", k[0],
-                                                                        order.get(k[1].split(" ")[0]), k[1])):
+                                                                        order.get(k[1].split(" ")[0], len(order)),
+                                                                        k[1])):
         cells = []
         for s in suites:
             xs = list(by_seed.get((setting, v, s), {}).values())
