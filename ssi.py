@@ -1259,8 +1259,9 @@ def cmd_eval(a) -> int:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Results: one JSON per (suite, variant, training seed, setting, commit) under results/; tables are built from these
-# files only, so the protocol can be completed over several sittings and every cell says how many seeds it holds.
+# Results: one JSON per (suite, variant, training seed, evaluation seed, setting, commit) under results/; tables are
+# built from these files only, so the protocol can be completed over several sittings and every cell says how many
+# training seeds and rollouts it holds.
 # The setting (tasks, demos, planner steps, preset, robot, sampler, U-Net, token grid, actions executed per chunk,
 # perception budgets, action space) keys both the file name and the table row: budgets and architectures never mix,
 # nor a few tasks' mean with a suite's.
@@ -1341,7 +1342,11 @@ def cell_name(result: dict) -> str:
 
 
 def result_path(result: dict, folder: str = "results") -> str:
-    return os.path.join(folder, f"{cell_name(result)}-{result.get('train_commit', result['commit'])}.json")
+    """The result's file: its cell, '-e<seed>' for an evaluation seed other than 0 (each evaluation seed its own
+    file, pooled by the table), then the commit that trained it."""
+    seed = result.get("eval_seed", 0)
+    return os.path.join(folder, f"{cell_name(result)}{f'-e{seed}' if seed else ''}-"
+                                f"{result.get('train_commit', result['commit'])}.json")
 
 
 def write_result(result: dict, folder: str = "results") -> str:
@@ -1351,11 +1356,12 @@ def write_result(result: dict, folder: str = "results") -> str:
 
 
 def results_table(folder: str = "results") -> str:
-    """Mean ± sd over training seeds per (setting, variant) row and suite, the rows of one setting side by side.
-    A setting other than the defaults gets its own rows; the perception budgets an SSI planner read are named with
-    its variant (dp reads none, and would otherwise never share a setting with ssi). A seed evaluated twice counts
-    once (its newest result, by the time it records: a fresh clone gives every file the same mtime)."""
-    by_seed: dict[tuple[str, str, str], dict[int, float]] = {}
+    """Success per (setting, variant) row and suite: mean ± sd over training seeds, each training seed's success
+    pooled over its evaluation seeds' rollouts. A setting other than the defaults gets its own rows; the perception
+    budgets an SSI planner read are named with its variant (dp reads none, and would otherwise never share a setting
+    with ssi). A training and evaluation seed evaluated twice counts once (its newest result, by the time it records:
+    a fresh clone gives every file the same mtime)."""
+    cells: dict[tuple[str, str, str], dict[int, dict[int, tuple[float, int]]]] = {}
     files = [f for f in os.listdir(folder) if f.endswith(".json")] if os.path.isdir(folder) else []
     results = []
     for f in files:
@@ -1365,25 +1371,29 @@ def results_table(folder: str = "results") -> str:
         tags = setting_tags(r)
         perception = tags.pop("perception", None)
         variant = r["variant"] + (f" ({perception})" if perception else "")
-        by_seed.setdefault((", ".join(tags.values()), variant, r["suite"]), {})[r.get("seed", 0)] = 100 * r["mean"]
-    suites = [s for s in sim.SUITES if any(k[2] == s for k in by_seed)]
+        rollouts = r["episodes"] * result_setting(r)["tasks"]
+        cell = cells.setdefault((", ".join(tags.values()), variant, r["suite"]), {})
+        cell.setdefault(r.get("seed", 0), {})[r.get("eval_seed", 0)] = (r["mean"], rollouts)
+    suites = [s for s in sim.SUITES if any(k[2] == s for k in cells)]
     if not suites:
         return f"no results in {folder}/ yet: run python ssi.py protocol"
     lines = ["| setting | variant | " + " | ".join(suites) + " |", "|---|---|" + "---|" * len(suites)]
     order = {v: i for i, v in enumerate(VARIANTS)}
-    for setting, v in sorted({k[:2] for k in by_seed}, key=lambda k: (k[0] != "", k[0],
-                                                                        order.get(k[1].split(" ")[0], len(order)),
-                                                                        k[1])):
-        cells = []
+    for setting, v in sorted({k[:2] for k in cells}, key=lambda k: (k[0] != "", k[0],
+                                                                     order.get(k[1].split(" ")[0], len(order)),
+                                                                     k[1])):
+        row = []
         for s in suites:
-            xs = list(by_seed.get((setting, v, s), {}).values())
-            if not xs:
-                cells.append("—")
-            else:
-                m = sum(xs) / len(xs)
-                sd = (sum((x - m) ** 2 for x in xs) / max(1, len(xs) - 1)) ** 0.5
-                cells.append(f"{m:.1f} ± {sd:.1f} (n={len(xs)})" if len(xs) > 1 else f"{m:.1f} (n=1)")
-        lines.append(f"| {setting or 'defaults'} | {v} | " + " | ".join(cells) + " |")
+            evals = list(cells.get((setting, v, s), {}).values())
+            if not evals:
+                row.append("—")
+                continue
+            n = [sum(r for _, r in e.values()) for e in evals]
+            xs = [100 * sum(m * r for m, r in e.values()) / k for e, k in zip(evals, n)]
+            m = sum(xs) / len(xs)
+            sd = (sum((x - m) ** 2 for x in xs) / max(1, len(xs) - 1)) ** 0.5
+            row.append(f"{m:.1f}{f' ± {sd:.1f}' if len(xs) > 1 else ''} (n={len(xs)}, {sum(n)} rollouts)")
+        lines.append(f"| {setting or 'defaults'} | {v} | " + " | ".join(row) + " |")
     return "\n".join(lines)
 
 

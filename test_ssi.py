@@ -1787,7 +1787,8 @@ def test_ssi_ddp_smoke_two_gloo_processes(_ssi_tiny_run):
 
 def test_ssi_results_table_marks_missing_cells(tmp_path):
     # results as eval writes them today: with their sampler and actions per chunk
-    today = {"sampler": ssi.TrainConfig().sampler, "action_steps": ssi.preset_fields("cpu")["action_steps"]}
+    today = {"sampler": ssi.TrainConfig().sampler, "action_steps": ssi.preset_fields("cpu")["action_steps"],
+             "episodes": 20}
 
     def put(result: dict) -> str:
         return ssi.write_result({**today, **result}, str(tmp_path))
@@ -1801,16 +1802,16 @@ def test_ssi_results_table_marks_missing_cells(tmp_path):
     old = put({"suite": "goal", "variant": "ssi", "seed": 1, "commit": "abc", "mean": 0.4, "unet": unet + "-128"})
     put({"suite": "goal", "variant": "ssi", "seed": 2, "commit": "abc", "mean": 0.8, "unet": unet})
     table = ssi.results_table(str(tmp_path))
-    assert "| defaults | ssi | 70.0 (n=1) | 83.3 ± 5.8 (n=3) |" in table   # seed 0 re-evaluated: counted once
-    assert "| 100 steps | ssi | — | 10.0 (n=1) |" in table                    # another budget: its own row
-    assert f"| {unet}-128 unet | ssi | — | 40.0 (n=1) |" in table and f"-u{unet}-128-" in old   # another U-Net too
+    assert "| defaults | ssi | 70.0 (n=1, 200 rollouts) | 83.3 ± 5.8 (n=3, 600 rollouts) |" in table   # seed 0 re-evaluated: counted once
+    assert "| 100 steps | ssi | — | 10.0 (n=1, 200 rollouts) |" in table                    # another budget: its own row
+    assert f"| {unet}-128 unet | ssi | — | 40.0 (n=1, 200 rollouts) |" in table and f"-u{unet}-128-" in old   # another U-Net too
     grid = put({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.3, "grid": 8})
-    assert "| 8×8 grid | dp | — | 30.0 (n=1) |" in ssi.results_table(str(tmp_path)) and "-g8-" in grid
+    assert "| 8×8 grid | dp | — | 30.0 (n=1, 200 rollouts) |" in ssi.results_table(str(tmp_path)) and "-g8-" in grid
     fewer = put({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.2, "action_steps": 4})
-    assert "| 4 actions per chunk | dp | — | 20.0 (n=1) |" in ssi.results_table(str(tmp_path)) and "-a4-" in fewer
+    assert "| 4 actions per chunk | dp | — | 20.0 (n=1, 200 rollouts) |" in ssi.results_table(str(tmp_path)) and "-a4-" in fewer
     twelve = put({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.5, "action_steps": 12})
     assert "-a12" not in twelve   # the preset's: the default row
-    assert "| defaults | dp | — | 50.0 (n=1) |" in table
+    assert "| defaults | dp | — | 50.0 (n=1, 200 rollouts) |" in table
     # perception trained on other budgets: its own row and file; dp reads no SSI, so it has none to differ in
     budgets = "depth500-layout250-motion700"
     path = put({"suite": "spatial", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.6, "perception": budgets})
@@ -1823,28 +1824,33 @@ def test_ssi_results_table_marks_missing_cells(tmp_path):
               **today}
     assert ssi.result_path(result).endswith("-panda-abc.json") and ssi.setting_tags(result) == {}
     table = ssi.results_table(str(tmp_path))
-    assert f"| defaults | ssi ({budgets} perception) | 60.0 (n=1) | — |" in table
-    assert "| defaults | ssi | 70.0 (n=1) |" in table
+    assert f"| defaults | ssi ({budgets} perception) | 60.0 (n=1, 200 rollouts) | — |" in table
+    assert "| defaults | ssi | 70.0 (n=1, 200 rollouts) |" in table
     # re-evaluations on a fresh clone (every file the same mtime): the newest recorded time wins, not the name
     for commit, finished, mean in (("zz9", "2026-01-02T00:00:00Z", 0.3), ("aa1", "2026-01-03T00:00:00Z", 0.2)):
         put({"suite": "goal", "variant": "dp", "seed": 0, "commit": commit, "mean": mean, "finished": finished})
     for f in tmp_path.iterdir():
         os.utime(f, (1e9, 1e9))
-    assert "| defaults | dp | — | 20.0 (n=1) |" in ssi.results_table(str(tmp_path))
+    assert "| defaults | dp | — | 20.0 (n=1, 200 rollouts) |" in ssi.results_table(str(tmp_path))
     # a mean over the first few tasks, or of a planner predicting position targets, is a row of its own
     few = put({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.7, "n_tasks": 4,
                "actions": "target"})
     assert "-0-t4-d10-" in few and "-target-abc.json" in few
-    assert "| 4 tasks, target actions | dp | — | 70.0 (n=1) |" in ssi.results_table(str(tmp_path))
+    assert "| 4 tasks, target actions | dp | — | 70.0 (n=1, 80 rollouts) |" in ssi.results_table(str(tmp_path))
     # results written before eval recorded its sampler and actions per chunk ran DDIM-16 and 8, then the defaults
-    before = ssi.write_result({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.6},
-                              str(tmp_path))
+    before = ssi.write_result({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.6,
+                               "episodes": 20}, str(tmp_path))
     assert "-ddim16-a8-" in before
     table = ssi.results_table(str(tmp_path))
-    assert "| ddim16 sampler, 8 actions per chunk | dp | — | 60.0 (n=1) |" in table
+    assert "| ddim16 sampler, 8 actions per chunk | dp | — | 60.0 (n=1, 200 rollouts) |" in table
     # one setting's variants side by side, the defaults first: ssi, its other perception budgets, then dp
     rows = [line.split(" | ")[:2] for line in table.splitlines()[2:]]
     assert rows[:3] == [["| defaults", "ssi"], ["| defaults", f"ssi ({budgets} perception)"], ["| defaults", "dp"]]
+    # another evaluation seed of a training seed: its own file, pooled with the first by rollouts, still one seed
+    other = put({"suite": "spatial", "variant": "ssi", "seed": 0, "eval_seed": 1, "commit": "abc", "mean": 0.4,
+                 "episodes": 10})
+    assert other.endswith("-panda-e1-abc.json")
+    assert "| defaults | ssi | 60.0 (n=1, 300 rollouts) |" in ssi.results_table(str(tmp_path))
 
 
 def test_ssi_success_table_gives_the_rollout_standard_error():
