@@ -1388,8 +1388,8 @@ def results_table(folder: str = "results") -> str:
             if not evals:
                 row.append("—")
                 continue
-            n = [sum(r for _, r in e.values()) for e in evals]
-            xs = [100 * sum(m * r for m, r in e.values()) / k for e, k in zip(evals, n)]
+            n = [sum(c for _, c in e.values()) for e in evals]
+            xs = [100 * sum(p * c for p, c in e.values()) / total for e, total in zip(evals, n)]
             m = sum(xs) / len(xs)
             sd = (sum((x - m) ** 2 for x in xs) / max(1, len(xs) - 1)) ** 0.5
             row.append(f"{m:.1f}{f' ± {sd:.1f}' if len(xs) > 1 else ''} (n={len(xs)}, {sum(n)} rollouts)")
