@@ -1802,13 +1802,15 @@ def test_ssi_results_table_marks_missing_cells(tmp_path):
     old = put({"suite": "goal", "variant": "ssi", "seed": 1, "commit": "abc", "mean": 0.4, "unet": unet + "-128"})
     put({"suite": "goal", "variant": "ssi", "seed": 2, "commit": "abc", "mean": 0.8, "unet": unet})
     table = ssi.results_table(str(tmp_path))
-    assert "| defaults | ssi | 70.0 (n=1, 200 rollouts) | 83.3 ± 5.8 (n=3, 600 rollouts) |" in table   # seed 0 re-evaluated: counted once
-    assert "| 100 steps | ssi | — | 10.0 (n=1, 200 rollouts) |" in table                    # another budget: its own row
-    assert f"| {unet}-128 unet | ssi | — | 40.0 (n=1, 200 rollouts) |" in table and f"-u{unet}-128-" in old   # another U-Net too
+    # seed 0 re-evaluated: counted once; another budget its own row, another U-Net too
+    assert "| defaults | ssi | 70.0 (n=1, 200 rollouts) | 83.3 ± 5.8 (n=3, 600 rollouts) |" in table
+    assert "| 100 steps | ssi | — | 10.0 (n=1, 200 rollouts) |" in table
+    assert f"| {unet}-128 unet | ssi | — | 40.0 (n=1, 200 rollouts) |" in table and f"-u{unet}-128-" in old
     grid = put({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.3, "grid": 8})
     assert "| 8×8 grid | dp | — | 30.0 (n=1, 200 rollouts) |" in ssi.results_table(str(tmp_path)) and "-g8-" in grid
     fewer = put({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.2, "action_steps": 4})
-    assert "| 4 actions per chunk | dp | — | 20.0 (n=1, 200 rollouts) |" in ssi.results_table(str(tmp_path)) and "-a4-" in fewer
+    assert "| 4 actions per chunk | dp | — | 20.0 (n=1, 200 rollouts) |" in ssi.results_table(str(tmp_path))
+    assert "-a4-" in fewer
     twelve = put({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.5, "action_steps": 12})
     assert "-a12" not in twelve   # the preset's: the default row
     assert "| defaults | dp | — | 50.0 (n=1, 200 rollouts) |" in table
