@@ -242,8 +242,10 @@ def cmd_collect(a) -> int:
 # The run's configuration. config.json holds this plus every module's config, the variant and the git commit.
 
 STAGES = ("all", "collect", "depth", "layout", "motion", "planner")
-# ICMP training steps per suite: the long suite's videos are ~1.5x as long (two objects move in turn) and its
-# track predictor needs twice the others' steps to meet the ADE target (figures at TrainConfig.motion_steps)
+# LGOL and ICMP training steps per suite, the fewest measured that meet their held-out targets (figures at
+# TrainConfig.layout_steps and .motion_steps): the long suite's videos are ~1.5x as long (two objects move in turn)
+# and both its modules need twice the others' steps
+LAYOUT_STEPS = {"spatial": 750, "goal": 750, "object": 750, "long": 1500}
 MOTION_STEPS = {"spatial": 7000, "goal": 7000, "object": 7000, "long": 14000}
 
 
@@ -262,10 +264,12 @@ class TrainConfig:
     steps: int = 3000               # planner optimisation steps (9.6 min at batch 64 on 2 cores here)
     batch: int = 64
     depth_steps: int = 500
-    layout_steps: int = 1500        # held-out recall / precision of named objects (target ≥ 0.95 / ≥ 0.9): 250
-                                    # steps 0.942 / 0.944 (spatial); 750 steps 0.976 / 0.976 (spatial), 0.971 /
-                                    # 0.974 (goal), 0.960 / 0.964 (object), 0.943 / 0.950 (long); 1500 steps long
-                                    # 0.966 / 0.971. 8 phrases a frame, ~0.3 s a step at 2 threads
+    layout_steps: int | None = None # None: the suite's LAYOUT_STEPS. Held-out recall / precision of named objects
+                                    # (target ≥ 0.95 / ≥ 0.9): 250 steps 0.942 / 0.944 (spatial); 750 steps 0.976 /
+                                    # 0.976 (spatial), 0.971 / 0.974 (goal), 0.960 / 0.964 (object), 0.943 / 0.950
+                                    # (long); 1500 steps spatial 0.983 / 0.987, long 0.966 / 0.971. 8 phrases a
+                                    # frame, ~0.55 s a step at 2 threads (stop 24: spatial at 1500 steps was 850
+                                    # s of a 2,883 s default run, over the 45-minute budget)
     motion_steps: int | None = None # None: the suite's MOTION_STEPS. Held-out ADE against 'points stay still'
                                     # (target ≤ 0.5×): spatial 700 steps 0.75×, 2100 0.55×, 3500 0.46×, 7000
                                     # 0.35×; goal (more motion per scene) 3500 0.56×, 7000 0.44×; object 7000
@@ -289,6 +293,8 @@ class TrainConfig:
     text_backend: str = "hash"
 
     def __post_init__(self):
+        if self.layout_steps is None:
+            self.layout_steps = LAYOUT_STEPS[self.suite]
         if self.motion_steps is None:
             self.motion_steps = MOTION_STEPS[self.suite]
 
@@ -1284,7 +1290,7 @@ def preset_fields(preset: str) -> dict:
 
 
 def perception_name(tc: TrainConfig) -> str:
-    """The perception training budgets the variant's planner read, e.g. 'depth500-layout1500-motion7000'; 'none'
+    """The perception training budgets the variant's planner read, e.g. 'depth500-layout750-motion7000'; 'none'
     for one that reads no SSI (dp)."""
     if not reads_ssi(module_configs(tc)["planner"]):
         return "none"
