@@ -261,7 +261,7 @@ class TrainConfig:
     variant: str = "ssi"
     preset: str = "cpu"
     seed: int = 0
-    steps: int = 3000               # planner optimisation steps (9.6 min at batch 64 on 2 cores here)
+    steps: int = 3000               # planner optimisation steps (batch 64: 838 s of stop 24's default run)
     batch: int = 64
     depth_steps: int = 500
     layout_steps: int | None = None # None: the suite's LAYOUT_STEPS. Held-out recall / precision of named objects
