@@ -827,29 +827,40 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
     model.set_normalizer(cache["actions"], cache["proprio"], cache["text"])
     ema = planner.EMA(model, pcfg.ema_power, pcfg.ema_max)
     opt, sched = planner.make_optimizer(model, tc.steps)
+    # two random streams: g draws the batches and their augmentations, the global generator the diffusion noise and
+    # timesteps (DAP.forward); the checkpoint holds both, so a resumed run ends with an uninterrupted run's weights
     g = torch.Generator().manual_seed(tc.seed * 7919 + rank)
-    ckpt, start = os.path.join(run, "checkpoint.pt"), 0
+    if rank:
+        torch.manual_seed(tc.seed * 7919 + rank + 1)  # noise of its own per rank; rank 0's is a single process's
+    ckpt, start, avg = os.path.join(run, "checkpoint.pt"), 0, None
     if resume and os.path.exists(ckpt):
         st = load_file(ckpt, "checkpoint")
         model.load_state_dict(st["model"])
         ema.model.load_state_dict(st["ema"])
-        ema.updates, start = st["ema_updates"], st["step"]
+        ema.updates, start, avg = st["ema_updates"], st["step"], st.get("loss_avg")
         opt.load_state_dict(st["opt"])
         sched.load_state_dict(st["sched"])
         if rank == 0:
             g.set_state(st["rng"])
+            if "noise_rng" in st:   # older checkpoints lack it: their noise restarts from step 0's stream
+                torch.set_rng_state(st["noise_rng"])
+                if device.type == "cuda":
+                    torch.cuda.set_rng_state(st["cuda_rng"], device)
         else:
             g.manual_seed(tc.seed * 7919 + rank + 104729 * start)
+            torch.manual_seed(tc.seed * 7919 + rank + 1 + 104729 * start)
     net = DistributedDataParallel(model) if world > 1 else model
     n = len(cache["actions"])
     bar = tqdm(range(start, tc.steps), desc="planner", initial=start, total=tc.steps, disable=rank > 0)
-    avg = None
 
     def save(step):
         if rank == 0:
+            rng = {"rng": g.get_state(), "noise_rng": torch.get_rng_state()}
+            if device.type == "cuda":
+                rng["cuda_rng"] = torch.cuda.get_rng_state(device)
             atomic_save({"model": model.state_dict(), "ema": ema.model.state_dict(), "ema_updates": ema.updates,
-                         "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step, "rng": g.get_state()},
-                        ckpt)
+                         "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step, "loss_avg": avg,
+                         **rng}, ckpt)
             atomic_save(ema.model.state_dict(), os.path.join(run, "planner.pt"))
     for step in bar:
         obs, actions = planner_batch(cache, torch.randint(n, (max(1, tc.batch // world),), generator=g), pcfg, tc,

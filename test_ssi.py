@@ -1685,6 +1685,41 @@ def test_ssi_resume_continues_where_it_stopped(_ssi_tiny_run):
     assert steps == [0, 19, 29]              # logged every 50 steps and at the end; nothing was redone
 
 
+def test_ssi_resumed_planner_matches_an_uninterrupted_one_bit_for_bit(_ssi_tiny_run, tmp_path, monkeypatch):
+    # the checkpoint holds every random stream training draws from (batches, augmentations, diffusion noise and
+    # timesteps), so a run stopped between checkpoints and resumed ends with the weights it would have had
+    import glob
+    tc, cfgs = ssi.load_config(str(_ssi_tiny_run / "runs" / "tiny"))
+    tc.steps, tc.batch, tc.checkpoint_every = 6, 8, 3
+    cache = ssi.load_file(glob.glob(str(_ssi_tiny_run / "runs" / "_perception" / "*" / "ssi*-hybrid-*.pt"))[0])
+
+    def train(name, resume=False):
+        os.makedirs(tmp_path / name, exist_ok=True)
+        return ssi.train_planner(tc, cfgs["planner"], cache, str(tmp_path / name), torch.device("cpu"),
+                                 ssi.RunLog(str(tmp_path / name / "log.jsonl")), resume).state_dict()
+
+    straight = train("straight")
+    step, calls = planner.train_step, []
+
+    def stopped_after_four(*a, **k):
+        calls.append(1)
+        if len(calls) > 4:
+            raise KeyboardInterrupt
+        return step(*a, **k)
+    monkeypatch.setattr(planner, "train_step", stopped_after_four)
+    with pytest.raises(KeyboardInterrupt):
+        train("resumed")
+    assert ssi.load_file(str(tmp_path / "resumed" / "checkpoint.pt"))["step"] == 3
+    monkeypatch.setattr(planner, "train_step", step)
+    resumed = train("resumed", resume=True)
+
+    def same(a, b):   # a state dict holds tensors and the normaliser's dict of them
+        if isinstance(a, dict):
+            return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+        return torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b
+    assert same(straight, resumed)
+
+
 def test_ssi_train_unet_and_grid_flags_are_stored_with_the_run_and_rebuilt(_ssi_tiny_run):
     r = _cli(["train", *TINY, "--variant", "dp", "--steps", "5", "--unet", "16-32", "--grid", "8",
               "--out", "runs/tiny-u"], _ssi_tiny_run)
