@@ -827,28 +827,29 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
     model.set_normalizer(cache["actions"], cache["proprio"], cache["text"])
     ema = planner.EMA(model, pcfg.ema_power, pcfg.ema_max)
     opt, sched = planner.make_optimizer(model, tc.steps)
+    ckpt = os.path.join(run, "checkpoint.pt")
+    st = load_file(ckpt, "checkpoint") if resume and os.path.exists(ckpt) else None
+    start = st["step"] if st else 0
     # two random streams: g draws the batches and their augmentations, the global generator the diffusion noise and
-    # timesteps (DAP.forward); the checkpoint holds both, so a resumed run ends with an uninterrupted run's weights
-    g = torch.Generator().manual_seed(tc.seed * 7919 + rank)
+    # timesteps (DAP.forward). Rank 0 resumes both from the checkpoint, so a resumed run ends with an uninterrupted
+    # run's weights; other ranks seed both from `start`, the noise 2^40 away from every rank's batch seed
+    seed = tc.seed * 7919 + rank + 104729 * start
+    g = torch.Generator().manual_seed(seed)
     if rank:
-        torch.manual_seed(tc.seed * 7919 + rank + 1)  # noise of its own per rank; rank 0's is a single process's
-    ckpt, start, avg = os.path.join(run, "checkpoint.pt"), 0, None
-    if resume and os.path.exists(ckpt):
-        st = load_file(ckpt, "checkpoint")
+        torch.manual_seed(seed + (1 << 40))   # noise of its own per rank; rank 0's is a single process's
+    avg = None
+    if st:
         model.load_state_dict(st["model"])
         ema.model.load_state_dict(st["ema"])
-        ema.updates, start, avg = st["ema_updates"], st["step"], st.get("loss_avg")
+        ema.updates, avg = st["ema_updates"], st.get("loss_avg")
         opt.load_state_dict(st["opt"])
         sched.load_state_dict(st["sched"])
         if rank == 0:
             g.set_state(st["rng"])
             if "noise_rng" in st:   # older checkpoints lack it: their noise restarts from step 0's stream
                 torch.set_rng_state(st["noise_rng"])
-                if device.type == "cuda":
-                    torch.cuda.set_rng_state(st["cuda_rng"], device)
-        else:
-            g.manual_seed(tc.seed * 7919 + rank + 104729 * start)
-            torch.manual_seed(tc.seed * 7919 + rank + 1 + 104729 * start)
+            if device.type == "cuda" and "cuda_rng" in st:   # absent when the run began on the CPU
+                torch.cuda.set_rng_state(st["cuda_rng"], device)
     net = DistributedDataParallel(model) if world > 1 else model
     n = len(cache["actions"])
     bar = tqdm(range(start, tc.steps), desc="planner", initial=start, total=tc.steps, disable=rank > 0)
