@@ -1373,12 +1373,17 @@ def write_result(result: dict, folder: str = "results") -> str:
     return path
 
 
-def results_table(folder: str = "results") -> str:
+TABLE_ROWS = ("all", "today", "earlier")
+
+
+def results_table(folder: str = "results", rows: str = "all") -> str:
     """Success per (setting, variant) row and suite: mean ± sd over training seeds, each training seed's success
     pooled over its evaluation seeds' rollouts. A setting other than the defaults gets its own rows; the perception
     budgets an SSI planner read are named with its variant (dp reads none, and would otherwise never share a setting
     with ssi). A training and evaluation seed evaluated twice counts once (its newest result, by the time it records:
-    a fresh clone gives every file the same mtime)."""
+    a fresh clone gives every file the same mtime). rows="today" keeps the results evaluated as eval does today (its
+    default sampler and actions per chunk), "earlier" the others: stop 21's sampler lifted every planner re-evaluated
+    on the same weights (README), so the two read apart."""
     cells: dict[tuple[str, str, str], dict[int, dict[int, tuple[float, int]]]] = {}
     files = [f for f in os.listdir(folder) if f.endswith(".json")] if os.path.isdir(folder) else []
     results = []
@@ -1387,6 +1392,8 @@ def results_table(folder: str = "results") -> str:
             results.append((json.load(fh), os.path.getmtime(os.path.join(folder, f)), f))
     for r, _, _ in sorted(results, key=lambda x: (x[0].get("finished", ""), x[1], x[2])):
         tags = setting_tags(r)
+        if rows != "all" and (rows == "today") == ("sampler" in tags or "action_steps" in tags):
+            continue
         perception = tags.pop("perception", None)
         variant = r["variant"] + (f" ({perception})" if perception else "")
         rollouts = r["episodes"] * result_setting(r)["tasks"]
@@ -1416,7 +1423,7 @@ def results_table(folder: str = "results") -> str:
 
 
 def cmd_table(a) -> int:
-    print(results_table(a.results))
+    print(results_table(a.results, a.rows))
     return 0
 
 
@@ -1667,6 +1674,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     q = sub.add_parser("table", help="the results table from results/*.json")
     q.add_argument("--results", default="results")
+    q.add_argument("--rows", default="all", choices=TABLE_ROWS,
+                   help="today: results evaluated with eval's default sampler and actions per chunk; earlier: the rest")
 
     q = sub.add_parser("bench", help="speed of the modules and of one chunk end to end")
     q.add_argument("--sim", action="store_true")

@@ -1880,6 +1880,11 @@ def test_ssi_results_table_marks_missing_cells(tmp_path):
     assert "-ddim16-a8-" in before
     table = ssi.results_table(str(tmp_path))
     assert "| ddim16 sampler, 8 actions per chunk | dp | — | 60.0 (n=1, 200 rollouts) |" in table
+    # the table of today's evaluation and the one of earlier samplers split the rows between them
+    today_rows, earlier_rows = ([r.split(" | ")[:2] for r in ssi.results_table(str(tmp_path), rows).splitlines()[2:]]
+                                for rows in ("today", "earlier"))
+    assert sorted(today_rows + earlier_rows) == sorted(r.split(" | ")[:2] for r in table.splitlines()[2:])
+    assert earlier_rows == [["| 4 actions per chunk", "dp"], ["| ddim16 sampler, 8 actions per chunk", "dp"]]
     # one setting's variants side by side, the defaults first: ssi, its other perception budgets, then dp
     rows = [line.split(" | ")[:2] for line in table.splitlines()[2:]]
     assert rows[:3] == [["| defaults", "ssi"], ["| defaults", f"ssi ({budgets} perception)"], ["| defaults", "dp"]]
