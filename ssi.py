@@ -1391,9 +1391,9 @@ def results_table(folder: str = "results", rows: str = "all") -> str:
         with open(os.path.join(folder, f)) as fh:
             results.append((json.load(fh), os.path.getmtime(os.path.join(folder, f)), f))
     for r, _, _ in sorted(results, key=lambda x: (x[0].get("finished", ""), x[1], x[2])):
-        tags = setting_tags(r)
-        if rows != "all" and (rows == "today") == ("sampler" in tags or "action_steps" in tags):
+        if rows != "all" and bool(eval_tags(r)) != (rows == "earlier"):
             continue
+        tags = setting_tags(r)
         perception = tags.pop("perception", None)
         variant = r["variant"] + (f" ({perception})" if perception else "")
         rollouts = r["episodes"] * result_setting(r)["tasks"]
