@@ -1401,7 +1401,8 @@ def results_table(folder: str = "results", rows: str = "all") -> str:
         cell.setdefault(r.get("seed", 0), {})[r.get("eval_seed", 0)] = (r["mean"], rollouts)
     suites = [s for s in sim.SUITES if any(k[2] == s for k in cells)]
     if not suites:
-        return f"no results in {folder}/ yet: run python ssi.py protocol"
+        return (f"no results in {folder}/ yet: run python ssi.py protocol" if not results else
+                f"none of the {len(results)} results in {folder}/ is evaluated as --rows {rows} asks: try --rows all")
     lines = ["| setting | variant | " + " | ".join(suites) + " |", "|---|---|" + "---|" * len(suites)]
     order = {v: i for i, v in enumerate(VARIANTS)}
     for setting, v in sorted({k[:2] for k in cells}, key=lambda k: (k[0] != "", k[0],

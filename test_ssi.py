@@ -1893,6 +1893,12 @@ def test_ssi_results_table_marks_missing_cells(tmp_path):
                  "episodes": 10})
     assert other.endswith("-panda-e1-abc.json")
     assert "| defaults | ssi | 60.0 (n=1, 300 rollouts) |" in ssi.results_table(str(tmp_path))
+    # a folder whose results are all of one kind, asked for the other: says so, not that the folder is empty
+    only_earlier = tmp_path / "earlier"
+    ssi.write_result({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.6, "episodes": 20},
+                     str(only_earlier))
+    assert ssi.results_table(str(only_earlier), "today").startswith("none of the 1 results")
+    assert ssi.results_table(str(tmp_path / "none"), "today").startswith("no results in")
 
 
 def test_ssi_success_table_gives_the_rollout_standard_error():
