@@ -12,6 +12,7 @@ Sub-commands (``python ssi.py <cmd> --help`` for every flag):
     eval      roll a trained run out on unseen seeds          python ssi.py eval --run runs/spatial-ssi-0
     protocol  the paper's protocol: variants × seeds, train + eval, results/*.json
     table     the results table from results/*.json           python ssi.py table
+    compare   two planners on the same initial states        python ssi.py compare runs/a runs/b
     bench     speed of every module and one chunk end to end  python ssi.py bench
     tracks    Lucas–Kanade point tracks for any video         python ssi.py tracks --video clip.mp4 --out t.pt
 
@@ -1194,12 +1195,12 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     except ValueError as e:
         raise ValueError(f"--action-steps: {e}") from None
     tasks = task_indices(tc.suite, tc.tasks)
-    per_task, outcomes, grasp_cm, t0, total_steps = {}, {}, {}, time.time(), 0
+    per_task, outcomes, grasp_cm, wins_by_rollout, t0, total_steps = {}, {}, {}, {}, time.time(), 0
     bar = tqdm(total=len(tasks) * episodes, desc=f"eval {tc.suite}", unit="ep")
     for k in tasks:
         name = sim.SUITES[tc.suite][k].name
         env = sim.make_env(tc.suite, k, robot=tc.robot, image_size=128, seed=eval_seed(k, 0, seed))
-        wins, kinds, grasps = 0, dict.fromkeys(Outcome.KINDS, 0), {"success": [], "failed": []}
+        wins, kinds, grasps, won = 0, dict.fromkeys(Outcome.KINDS, 0), {"success": [], "failed": []}, ""
         for i in range(episodes):
             vid = os.path.join(run, "videos", f"{name}-{i}.mp4") if video and i < 2 else None
             if vid:
@@ -1207,6 +1208,7 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
             ok, n, outcome = rollout(env, k, composer, model, tc, eval_seed(k, i, seed), device, vid, sampler,
                                       action_steps)
             wins += ok
+            won += "1" if ok else "0"
             kinds[outcome.kind(ok)] += 1
             if outcome.grasp_xy_cm is not None:
                 grasps["success" if ok else "failed"].append(outcome.grasp_xy_cm)
@@ -1216,6 +1218,7 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
         env.close()
         per_task[name] = wins / episodes
         outcomes[name] = kinds
+        wins_by_rollout[name] = won
         grasp_cm[name] = {k: round(_median(v), 2) if v else None for k, v in grasps.items()}
     bar.close()
     mean = sum(per_task.values()) / len(per_task)
@@ -1224,7 +1227,7 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
             "n_tasks": len(tasks), "actions": tc.actions,
             "unet": unet_name(cfgs["planner"].down_dims), "grid": cfgs["planner"].grid,
             "action_steps": action_steps, "perception": perception_name(tc),
-            "tasks": per_task, "outcomes": outcomes, "grasp_xy_cm_median": grasp_cm,
+            "tasks": per_task, "outcomes": outcomes, "grasp_xy_cm_median": grasp_cm, "rollouts": wins_by_rollout,
             "mean": mean, "wall_s": round(time.time() - t0, 1), "control_steps": total_steps, "run": run,
             "commit": git_commit(), "train_commit": _run_commit(run),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
@@ -1428,6 +1431,86 @@ def cmd_table(a) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# `compare`: two planners evaluated on the same initial states (the same suite and evaluation seeds), rollout by
+# rollout. Pairing removes the initial states' own difficulty from the difference's error: the unpaired error of
+# a 2–3-point gap at 600 rollouts each (~2.7 points) is as large as the gaps the paper's ablations report.
+
+def evaluations(path: str) -> dict[int, dict]:
+    """The evaluations at `path` by evaluation seed: a run folder's eval-<seed>.json (eval's default sampler and
+    actions per chunk), or one eval or result JSON file."""
+    if os.path.isdir(path):
+        files = [os.path.join(path, f) for f in sorted(os.listdir(path)) if re.fullmatch(r"eval-\d+\.json", f)]
+    elif os.path.isfile(path) and path.endswith(".json"):
+        files = [path]
+    else:
+        raise ValueError(f"{path}: neither a run folder nor an eval JSON file (runs are made by python ssi.py train)")
+    out = {}
+    for f in files:
+        with open(f) as fh:
+            r = json.load(fh)
+        out[r.get("eval_seed", 0)] = r
+    return out
+
+
+def paired_difference(a: dict, b: dict) -> dict:
+    """A − B over the rollouts two evaluations share — the same task and initial state, rollout i of a task at one
+    evaluation seed — as success rates and their difference, its standard error from the per-rollout differences
+    (paired) and from the two rates alone (unpaired), and how many rollouts only A or only B won."""
+    pairs = [(int(x), int(y)) for task, won in a["rollouts"].items()
+             for x, y in zip(won, b["rollouts"].get(task, ""))]
+    n = len(pairs)
+    if not n:
+        raise ValueError(f"no rollout in common: tasks {sorted(a['rollouts'])} against {sorted(b['rollouts'])}")
+    pa, pb = sum(x for x, _ in pairs) / n, sum(y for _, y in pairs) / n
+    d = [x - y for x, y in pairs]
+    var = sum((v - (pa - pb)) ** 2 for v in d) / max(1, n - 1)
+    return {"rollouts": n, "a": pa, "b": pb, "diff": pa - pb, "paired_se": math.sqrt(var / n),
+            "unpaired_se": math.hypot(rollout_stderr(pa, n), rollout_stderr(pb, n)),
+            "only_a": sum(v > 0 for v in d), "only_b": sum(v < 0 for v in d)}
+
+
+def compare_table(path_a: str, path_b: str) -> str:
+    """Markdown: A against B per shared evaluation seed and over all their rollouts (paired_difference)."""
+    ea, eb = evaluations(path_a), evaluations(path_b)
+    for path, e in ((path_a, ea), (path_b, eb)):
+        old = sorted(s for s, r in e.items() if "rollouts" not in r)
+        if old:
+            raise ValueError(f"{path}: evaluation seed {', '.join(map(str, old))} holds no per-rollout outcomes "
+                             f"(evaluated before eval kept them): evaluate it again with python ssi.py eval --seed S")
+    suites = {r["suite"] for r in (*ea.values(), *eb.values())}
+    if len(suites) > 1:
+        raise ValueError(f"{path_a} and {path_b} are evaluated on different suites {sorted(suites)}: "
+                         f"their initial states differ")
+    seeds = sorted(set(ea) & set(eb))
+    if not seeds:
+        raise ValueError(f"{path_a} (evaluation seeds {sorted(ea)}) and {path_b} ({sorted(eb)}) share no "
+                         f"evaluation seed: run python ssi.py eval --seed S on both")
+    ra, rb = ea[seeds[0]], eb[seeds[0]]
+    lines = [f"A: {path_a} ({ra['variant']}, training seed {ra['seed']}); "
+             f"B: {path_b} ({rb['variant']}, training seed {rb['seed']})", "",
+             "| evaluation seed | rollouts | A | B | A − B | paired s.e. | unpaired s.e. | won by A only / B only |",
+             "|---|---|---|---|---|---|---|---|"]
+    merged = [{"rollouts": {}}, {"rollouts": {}}]
+    for s in seeds + ["all"]:
+        if s == "all":
+            a, b = merged
+        else:
+            a, b = ea[s], eb[s]
+            for m, r in zip(merged, (a, b)):
+                m["rollouts"].update({f"{s}/{t}": w for t, w in r["rollouts"].items()})
+        p = paired_difference(a, b)
+        lines.append(f"| {s} | {p['rollouts']} | {100 * p['a']:.1f}% | {100 * p['b']:.1f}% | "
+                     f"{100 * p['diff']:+.1f} | ±{100 * p['paired_se']:.1f} | ±{100 * p['unpaired_se']:.1f} | "
+                     f"{p['only_a']} / {p['only_b']} |")
+    return "\n".join(lines)
+
+
+def cmd_compare(a) -> int:
+    print(compare_table(a.a, a.b))
+    return 0
+
+
 
 # ---------------------------------------------------------------------------------------------------------------
 # `protocol`: the paper's protocol (10 demos per task, 3 training seeds, 20 rollouts per task) for a set of variants.
@@ -1554,7 +1637,7 @@ def cmd_tracks(a) -> int:
 
 
 COMMANDS = {"collect": cmd_collect, "train": cmd_train, "eval": cmd_eval, "protocol": cmd_protocol,
-            "table": cmd_table, "bench": cmd_bench, "tracks": cmd_tracks}
+            "table": cmd_table, "compare": cmd_compare, "bench": cmd_bench, "tracks": cmd_tracks}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -1677,6 +1760,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--results", default="results")
     q.add_argument("--rows", default="all", choices=TABLE_ROWS,
                    help="today: results evaluated with eval's default sampler and actions per chunk; earlier: the rest")
+
+    q = sub.add_parser("compare", help="two evaluations on the same initial states, rollout by rollout")
+    q.add_argument("a", help="a run folder (its eval-<seed>.json files) or an eval / result JSON file")
+    q.add_argument("b", help="the same, for the planner A is compared with")
 
     q = sub.add_parser("bench", help="speed of the modules and of one chunk end to end")
     q.add_argument("--sim", action="store_true")

@@ -1632,6 +1632,9 @@ def test_ssi_end_to_end_train_and_eval(_ssi_tiny_run):
     (legacy / "config.json").write_text(json.dumps({**cfg, "train": {**cfg["train"], "ddim_steps": 16}}))
     assert ssi.load_config(str(legacy))[0].sampler == "ddpm16"
     assert all(sum(kinds.values()) == 1 for kinds in res["outcomes"].values()) and "failed: lifted nothing" in r.stdout
+    assert {t: w.count("1") / len(w) for t, w in res["rollouts"].items()} == res["tasks"]
+    r = _cli(["compare", "runs/tiny", "runs/tiny"], _ssi_tiny_run)   # the same rollouts: no difference, no error
+    assert r.returncode == 0 and "| all | 2 |" in r.stdout and "| +0.0 | ±0.0 |" in r.stdout, r.stderr[-3000:]
     assert any(f.startswith("goal-ssi-0-") for f in os.listdir(_ssi_tiny_run / "results"))
     # fewer actions executed per chunk: its own eval file and result cell; the default eval's files are kept
     r = _cli(["eval", "--run", "runs/tiny", "--episodes", "1", "--action-steps", "4"], _ssi_tiny_run)
@@ -1899,6 +1902,39 @@ def test_ssi_results_table_marks_missing_cells(tmp_path):
                      str(only_earlier))
     assert ssi.results_table(str(only_earlier), "today").startswith("none of the 1 results")
     assert ssi.results_table(str(tmp_path / "none"), "today").startswith("no results in")
+
+
+def test_ssi_compare_pairs_rollouts_by_initial_state(tmp_path, capsys):
+    def evaluation(run, seed, rollouts=None, **extra):
+        os.makedirs(tmp_path / run, exist_ok=True)
+        r = {"suite": "goal", "variant": run, "seed": 0, "eval_seed": seed, **extra}
+        if rollouts is not None:   # an evaluation of before per-rollout outcomes has none
+            r["rollouts"] = rollouts
+        (tmp_path / run / f"eval-{seed}.json").write_text(json.dumps(r))
+
+    evaluation("a", 0, {"t1": "1100", "t2": "1010"})
+    evaluation("b", 0, {"t1": "1000", "t2": "0110"})
+    p = ssi.paired_difference(*ssi.evaluations(str(tmp_path / "a")).values(),
+                              *ssi.evaluations(str(tmp_path / "b")).values())
+    # d = (0, 1, 0, 0, 1, -1, 0, 0): mean 1/8, sample variance (5 · 0.125² + 2 · 0.875² + 1.125²) / 7 = 2.875 / 7
+    assert (p["rollouts"], p["a"], p["b"], p["only_a"], p["only_b"]) == (8, 0.5, 0.375, 2, 1)
+    assert abs(p["diff"] - 0.125) < 1e-12 and abs(p["paired_se"] - math.sqrt(2.875 / 7 / 8)) < 1e-12
+    # outcomes that follow the initial state: pairing leaves only the disagreements in the error
+    same = {"t1": "1100" * 25, "t2": "0011" * 25}
+    p = ssi.paired_difference({"rollouts": same}, {"rollouts": {**same, "t2": "1011" + "0011" * 24}})
+    assert p["paired_se"] < p["unpaired_se"] / 5 and (p["only_a"], p["only_b"]) == (0, 1)
+    evaluation("a", 1, {"t1": "11", "t2": "00"})
+    evaluation("b", 1, {"t1": "01", "t2": "00"})
+    table = ssi.compare_table(str(tmp_path / "a"), str(tmp_path / "b"))
+    assert "| 1 | 4 | 50.0% | 25.0% | +25.0 |" in table and "| all | 12 | 50.0% | 33.3% | +16.7 |" in table
+    evaluation("c", 2, {"t1": "1"})
+    evaluation("old", 0, tasks={"t1": 1.0})
+    evaluation("spatial", 0, {"t1": "1"}, suite="spatial")
+    for args, needle in ((["a", "c"], "share no evaluation seed"), (["a", "old"], "holds no per-rollout outcomes"),
+                         (["a", "spatial"], "different suites"), (["a", "missing"], "neither a run folder")):
+        assert ssi.main(["compare", *(str(tmp_path / x) for x in args)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
 
 
 def test_ssi_success_table_gives_the_rollout_standard_error():
