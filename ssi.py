@@ -1476,8 +1476,9 @@ def compare_table(path_a: str, path_b: str) -> str:
     for path, e in ((path_a, ea), (path_b, eb)):
         old = sorted(s for s, r in e.items() if "rollouts" not in r)
         if old:
-            raise ValueError(f"{path}: evaluation seed {', '.join(map(str, old))} holds no per-rollout outcomes "
-                             f"(evaluated before eval kept them): evaluate it again with python ssi.py eval --seed S")
+            seeds = f"seeds {', '.join(map(str, old))}" if len(old) > 1 else f"seed {old[0]}"
+            raise ValueError(f"{path}: no per-rollout outcomes for evaluation {seeds} (evaluated before eval kept "
+                             f"them): evaluate again with python ssi.py eval --seed S")
     suites = {r["suite"] for r in (*ea.values(), *eb.values())}
     if len(suites) > 1:
         raise ValueError(f"{path_a} and {path_b} are evaluated on different suites {sorted(suites)}: "

@@ -1930,7 +1930,8 @@ def test_ssi_compare_pairs_rollouts_by_initial_state(tmp_path, capsys):
     evaluation("c", 2, {"t1": "1"})
     evaluation("old", 0, tasks={"t1": 1.0})
     evaluation("spatial", 0, {"t1": "1"}, suite="spatial")
-    for args, needle in ((["a", "c"], "share no evaluation seed"), (["a", "old"], "holds no per-rollout outcomes"),
+    for args, needle in ((["a", "c"], "share no evaluation seed"),
+                         (["a", "old"], "no per-rollout outcomes for evaluation seed 0 "),
                          (["a", "spatial"], "different suites"), (["a", "missing"], "neither a run folder")):
         assert ssi.main(["compare", *(str(tmp_path / x) for x in args)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
