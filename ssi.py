@@ -1200,23 +1200,22 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     for k in tasks:
         name = sim.SUITES[tc.suite][k].name
         env = sim.make_env(tc.suite, k, robot=tc.robot, image_size=128, seed=eval_seed(k, 0, seed))
-        wins, kinds, grasps, won = 0, dict.fromkeys(Outcome.KINDS, 0), {"success": [], "failed": []}, ""
+        won, kinds, grasps = "", dict.fromkeys(Outcome.KINDS, 0), {"success": [], "failed": []}
         for i in range(episodes):
             vid = os.path.join(run, "videos", f"{name}-{i}.mp4") if video and i < 2 else None
             if vid:
                 os.makedirs(os.path.dirname(vid), exist_ok=True)
             ok, n, outcome = rollout(env, k, composer, model, tc, eval_seed(k, i, seed), device, vid, sampler,
                                       action_steps)
-            wins += ok
             won += "1" if ok else "0"
             kinds[outcome.kind(ok)] += 1
             if outcome.grasp_xy_cm is not None:
                 grasps["success" if ok else "failed"].append(outcome.grasp_xy_cm)
             total_steps += n
             bar.update(1)
-            bar.set_postfix(task=name[:20], success=f"{wins}/{i + 1}")
+            bar.set_postfix(task=name[:20], success=f"{won.count('1')}/{i + 1}")
         env.close()
-        per_task[name] = wins / episodes
+        per_task[name] = won.count("1") / episodes
         outcomes[name] = kinds
         wins_by_rollout[name] = won
         grasp_cm[name] = {k: round(_median(v), 2) if v else None for k, v in grasps.items()}
@@ -1476,8 +1475,8 @@ def compare_table(path_a: str, path_b: str) -> str:
     for path, e in ((path_a, ea), (path_b, eb)):
         old = sorted(s for s, r in e.items() if "rollouts" not in r)
         if old:
-            seeds = f"seeds {', '.join(map(str, old))}" if len(old) > 1 else f"seed {old[0]}"
-            raise ValueError(f"{path}: no per-rollout outcomes for evaluation {seeds} (evaluated before eval kept "
+            named = f"seeds {', '.join(map(str, old))}" if len(old) > 1 else f"seed {old[0]}"
+            raise ValueError(f"{path}: no per-rollout outcomes for evaluation {named} (evaluated before eval kept "
                              f"them): evaluate again with python ssi.py eval --seed S")
     suites = {r["suite"] for r in (*ea.values(), *eb.values())}
     if len(suites) > 1:
@@ -1492,14 +1491,8 @@ def compare_table(path_a: str, path_b: str) -> str:
              f"B: {path_b} ({rb['variant']}, training seed {rb['seed']})", "",
              "| evaluation seed | rollouts | A | B | A − B | paired s.e. | unpaired s.e. | won by A only / B only |",
              "|---|---|---|---|---|---|---|---|"]
-    merged = [{"rollouts": {}}, {"rollouts": {}}]
-    for s in seeds + ["all"]:
-        if s == "all":
-            a, b = merged
-        else:
-            a, b = ea[s], eb[s]
-            for m, r in zip(merged, (a, b)):
-                m["rollouts"].update({f"{s}/{t}": w for t, w in r["rollouts"].items()})
+    pooled = [{"rollouts": {f"{s}/{t}": w for s in seeds for t, w in e[s]["rollouts"].items()}} for e in (ea, eb)]
+    for s, a, b in [(s, ea[s], eb[s]) for s in seeds] + [("all", *pooled)]:
         p = paired_difference(a, b)
         lines.append(f"| {s} | {p['rollouts']} | {100 * p['a']:.1f}% | {100 * p['b']:.1f}% | "
                      f"{100 * p['diff']:+.1f} | ±{100 * p['paired_se']:.1f} | ±{100 * p['unpaired_se']:.1f} | "
@@ -1510,7 +1503,6 @@ def compare_table(path_a: str, path_b: str) -> str:
 def cmd_compare(a) -> int:
     print(compare_table(a.a, a.b))
     return 0
-
 
 
 # ---------------------------------------------------------------------------------------------------------------
