@@ -1548,14 +1548,16 @@ def cmd_protocol(a) -> int:
 # `bench`: every module's speed and one action chunk end to end, the last line a JSON object.
 
 def machine() -> str:
-    """The CPU, cores and torch build the figures were measured on: the same code measured 48.9 ms and 19.8 ms per
-    DDIM-16 chunk on two 2-core machines of this project (an AMD EPYC, an Intel Xeon with AVX-512)."""
+    """The CPU, cores, the vector kernels torch dispatches to and the torch build the figures were measured on: the
+    same code measured 44.1, 33.2 and 19.8 ms per DDIM-16 chunk on three 2-core machines of this project: two AMD
+    EPYCs whose model names read alike (the first with AVX2 kernels) and an Intel Xeon with AVX-512 and AMX."""
     try:
         with open("/proc/cpuinfo") as f:
             cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
     except OSError:
         cpu = ""
-    return f"{cpu or platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
+    return (f"{cpu or platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+            f"{torch.backends.cpu.get_cpu_capability()}, torch {torch.__version__}")
 
 
 def cmd_bench(a) -> int:

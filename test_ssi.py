@@ -1503,7 +1503,7 @@ def test_bench_json_names_the_machine_it_measured(capsys):
     finally:
         torch.set_num_threads(n)
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert "cores, torch" in last["machine"] and last["threads"] == 1
+    assert f"cores, {torch.backends.cpu.get_cpu_capability()}, torch" in last["machine"] and last["threads"] == 1
     assert all(last[k] > 0 for k in ("depth_ms", "layout_ms", "motion_ms"))
 
 
