@@ -129,18 +129,25 @@ def _bert_features(texts: list[str], path: str, dim: int) -> tuple[torch.Tensor,
 # ---------------------------------------------------------------------------------------------------------------
 # Files: every write goes to a temp name and is renamed, every read is weights_only (no code execution).
 
+def tmp_name(path: str, suffix: str = "") -> str:
+    # one temp name per process: two trainings side by side that both build the same shared SSI cache would
+    # otherwise write one temp file at once, and one of them rename the other's half-written file
+    return f"{path}.{os.getpid()}.tmp{suffix}"
+
+
 def atomic_save(obj, path: str) -> None:
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp"
+    tmp = tmp_name(path)
     torch.save(obj, tmp)
     os.replace(tmp, path)
 
 
 def atomic_write_text(text: str, path: str) -> None:
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    with open(f"{path}.tmp", "w") as f:
+    tmp = tmp_name(path)
+    with open(tmp, "w") as f:
         f.write(text)
-    os.replace(f"{path}.tmp", path)
+    os.replace(tmp, path)
 
 
 def load_file(path: str, what: str = "file"):
@@ -447,9 +454,10 @@ def plot_losses(log: RunLog, path: str) -> None:
         cv2.putText(img, f"{stage}: log10 loss {ys.max():.2f} .. {ys.min():.2f}", (30, ph * k + 14),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     ok, buf = cv2.imencode(".png", img)
-    with open(f"{path}.tmp", "wb") as f:
+    tmp = tmp_name(path)
+    with open(tmp, "wb") as f:
         f.write(buf.tobytes())
-    os.replace(f"{path}.tmp", path)
+    os.replace(tmp, path)
 
 
 def fit(stage: str, opt: torch.optim.Optimizer, steps: int, step_fn, log: RunLog) -> float:
@@ -1015,8 +1023,9 @@ def cmd_train(a) -> int:
                 src = os.path.join(pdir, f"{name}.pt")
                 if not os.path.exists(src):
                     raise ValueError(f"{src} is missing: train it first with --stage {name}")
-                shutil.copyfile(src, os.path.join(run, f"{name}.pt.tmp"))
-                os.replace(os.path.join(run, f"{name}.pt.tmp"), os.path.join(run, f"{name}.pt"))
+                dst = os.path.join(run, f"{name}.pt")
+                shutil.copyfile(src, tmp_name(dst))
+                os.replace(tmp_name(dst), dst)
     barrier()
     if "planner" in stages:
         pcfg = cfgs["planner"]
@@ -1099,11 +1108,12 @@ def draw_ssi(rgb: torch.Tensor, ssi: dict, scale: int = 2) -> torch.Tensor:
 def write_video(frames: list[torch.Tensor], path: str, fps: int = 20) -> None:
     import cv2
     h, w, _ = frames[0].shape
-    out = cv2.VideoWriter(f"{path}.tmp.mp4", cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    tmp = tmp_name(path, ".mp4")    # cv2 picks the container from the extension
+    out = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
     for f in frames:
         out.write(cv2.cvtColor(f.numpy(), cv2.COLOR_RGB2BGR))
     out.release()
-    os.replace(f"{path}.tmp.mp4", path)
+    os.replace(tmp, path)
 
 
 def parse_sampler(text: str) -> tuple[str, int]:

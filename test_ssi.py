@@ -1814,6 +1814,24 @@ def test_ssi_foreign_or_truncated_weights_are_one_line_errors(_ssi_tiny_run, tmp
     assert r.returncode == 2 and not (tmp_path / "pwned").exists()
 
 
+def test_ssi_two_processes_saving_one_file_at_once_both_land_whole(tmp_path):
+    # two trainings side by side build the same shared SSI cache; each write must land whole, neither may fail
+    code = ("import os, sys, time, torch, ssi\n"
+            "x = torch.full((1_000_000,), float(sys.argv[1]))\n"
+            "open(sys.argv[2] + '.ready' + sys.argv[1], 'w').close()\n"   # start both loops together
+            "while len([f for f in os.listdir(os.path.dirname(sys.argv[2])) if '.ready' in f]) < 2: time.sleep(0.01)\n"
+            "for _ in range(30): ssi.atomic_save({'x': x}, sys.argv[2])\n")
+    path = str(tmp_path / "cache.pt")
+    env = {**os.environ, "PYTHONPATH": os.path.dirname(os.path.abspath(__file__))}
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(k), path], env=env, stderr=subprocess.PIPE, text=True)
+             for k in (1, 2)]
+    for p in procs:
+        assert p.wait(timeout=120) == 0, p.stderr.read()
+    x = torch.load(path, weights_only=True)["x"]
+    assert x.numel() == 1_000_000 and float(x[0]) in (1.0, 2.0) and bool((x == x[0]).all())
+    assert sorted(os.listdir(tmp_path)) == ["cache.pt", "cache.pt.ready1", "cache.pt.ready2"]
+
+
 def test_ssi_ddp_smoke_two_gloo_processes(_ssi_tiny_run):
     r = _cli(["--nproc_per_node", "2", os.path.join(ROOT, "ssi.py"), "train", *TINY, "--stage", "planner",
               "--steps", "4", "--batch", "8", "--out", "runs/ddp"], _ssi_tiny_run,
