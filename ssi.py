@@ -142,12 +142,16 @@ def atomic_save(obj, path: str) -> None:
     os.replace(tmp, path)
 
 
-def atomic_write_text(text: str, path: str) -> None:
+def atomic_write_bytes(data: bytes, path: str) -> None:
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     tmp = tmp_name(path)
-    with open(tmp, "w") as f:
-        f.write(text)
+    with open(tmp, "wb") as f:
+        f.write(data)
     os.replace(tmp, path)
+
+
+def atomic_write_text(text: str, path: str) -> None:
+    atomic_write_bytes(text.encode(), path)
 
 
 def load_file(path: str, what: str = "file"):
@@ -454,10 +458,7 @@ def plot_losses(log: RunLog, path: str) -> None:
         cv2.putText(img, f"{stage}: log10 loss {ys.max():.2f} .. {ys.min():.2f}", (30, ph * k + 14),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     ok, buf = cv2.imencode(".png", img)
-    tmp = tmp_name(path)
-    with open(tmp, "wb") as f:
-        f.write(buf.tobytes())
-    os.replace(tmp, path)
+    atomic_write_bytes(buf.tobytes(), path)
 
 
 def fit(stage: str, opt: torch.optim.Optimizer, steps: int, step_fn, log: RunLog) -> float:
@@ -1024,8 +1025,9 @@ def cmd_train(a) -> int:
                 if not os.path.exists(src):
                     raise ValueError(f"{src} is missing: train it first with --stage {name}")
                 dst = os.path.join(run, f"{name}.pt")
-                shutil.copyfile(src, tmp_name(dst))
-                os.replace(tmp_name(dst), dst)
+                tmp = tmp_name(dst)
+                shutil.copyfile(src, tmp)
+                os.replace(tmp, dst)
     barrier()
     if "planner" in stages:
         pcfg = cfgs["planner"]
