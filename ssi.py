@@ -1390,15 +1390,24 @@ def write_result(result: dict, folder: str = "results") -> str:
 TABLE_ROWS = ("all", "today", "earlier")
 
 
-def results_table(folder: str = "results", rows: str = "all") -> str:
+def _pooled(evals: dict[int, tuple[float, int, dict, int]], task: str | None = None) -> float:
+    """One training seed's success in %, its evaluation seeds' (mean, rollouts, per-task, episodes) pooled by
+    rollouts: over the whole suite, or over one task's episodes."""
+    if task is None:
+        return 100 * sum(p * c for p, c, _, _ in evals.values()) / sum(c for _, c, _, _ in evals.values())
+    return 100 * sum(ts[task] * eps for _, _, ts, eps in evals.values()) / sum(eps for *_, eps in evals.values())
+
+
+def results_table(folder: str = "results", rows: str = "all", by_task: str | None = None) -> str:
     """Success per (setting, variant) row and suite: mean ± sd over training seeds, each training seed's success
     pooled over its evaluation seeds' rollouts. A setting other than the defaults gets its own rows; the perception
     budgets an SSI planner read are named with its variant (dp reads none, and would otherwise never share a setting
     with ssi). A training and evaluation seed evaluated twice counts once (its newest result, by the time it records:
     a fresh clone gives every file the same mtime). rows="today" keeps the results evaluated as eval does today (its
     default sampler and actions per chunk), "earlier" the others: stop 21's sampler lifted every planner re-evaluated
-    on the same weights (README), so the two read apart."""
-    cells: dict[tuple[str, str, str], dict[int, dict[int, tuple[float, int]]]] = {}
+    on the same weights (README), so the two read apart. by_task="<suite>" gives that suite's rows task by task
+    instead, each task's success pooled the same way: where a setting's planners differ, and where all of them fail."""
+    cells: dict[tuple[str, str, str], dict[int, dict[int, tuple[float, int, dict, int]]]] = {}
     files = [f for f in os.listdir(folder) if f.endswith(".json")] if os.path.isdir(folder) else []
     results = []
     for f in files:
@@ -1412,24 +1421,39 @@ def results_table(folder: str = "results", rows: str = "all") -> str:
         variant = r["variant"] + (f" ({perception})" if perception else "")
         rollouts = r["episodes"] * result_setting(r)["tasks"]
         cell = cells.setdefault((", ".join(tags.values()), variant, r["suite"]), {})
-        cell.setdefault(r.get("seed", 0), {})[r.get("eval_seed", 0)] = (r["mean"], rollouts)
-    suites = [s for s in sim.SUITES if any(k[2] == s for k in cells)]
+        cell.setdefault(r.get("seed", 0), {})[r.get("eval_seed", 0)] = (r["mean"], rollouts, r.get("tasks") or {},
+                                                                       r["episodes"])
+    suites = [s for s in sim.SUITES if any(k[2] == s for k in cells) and by_task in (None, s)]
     if not suites:
+        if by_task and all(r["suite"] != by_task for r, _, _ in results):
+            return f"no {by_task} results in {folder}/ yet: run python ssi.py protocol --suite {by_task}"
         return (f"no results in {folder}/ yet: run python ssi.py protocol" if not results else
                 f"none of the {len(results)} results in {folder}/ is evaluated as --rows {rows} asks: try --rows all")
-    lines = ["| setting | variant | " + " | ".join(suites) + " |", "|---|---|" + "---|" * len(suites)]
     order = {v: i for i, v in enumerate(VARIANTS)}
-    for setting, v in sorted({k[:2] for k in cells}, key=lambda k: (k[0] != "", k[0],
-                                                                     order.get(k[1].split(" ")[0], len(order)),
-                                                                     k[1])):
+    keys = sorted({k[:2] for k in cells if k[2] in suites},
+                  key=lambda k: (k[0] != "", k[0], order.get(k[1].split(" ")[0], len(order)), k[1]))
+    if by_task:
+        tasks = [t.name for t in sim.SUITES[by_task]]
+        lines = ["| setting | variant | " + " | ".join(t.removeprefix(by_task + "_") for t in tasks) + " | mean |",
+                 "|---|---|" + "---|" * (len(tasks) + 1)]
+        for setting, v in keys:
+            evals = list(cells[(setting, v, by_task)].values())
+            row = []
+            for t in tasks + [None]:
+                xs = [_pooled(e, t) for e in evals if t is None or all(t in ts for _, _, ts, _ in e.values())]
+                row.append(f"{sum(xs) / len(xs):.1f}" if xs else "—")
+            lines.append(f"| {setting or 'defaults'} | {v} | " + " | ".join(row) + " |")
+        return "\n".join(lines)
+    lines = ["| setting | variant | " + " | ".join(suites) + " |", "|---|---|" + "---|" * len(suites)]
+    for setting, v in keys:
         row = []
         for s in suites:
             evals = list(cells.get((setting, v, s), {}).values())
             if not evals:
                 row.append("—")
                 continue
-            n = [sum(c for _, c in e.values()) for e in evals]
-            xs = [100 * sum(p * c for p, c in e.values()) / total for e, total in zip(evals, n)]
+            n = [sum(c for _, c, _, _ in e.values()) for e in evals]
+            xs = [_pooled(e) for e in evals]
             m = sum(xs) / len(xs)
             sd = (sum((x - m) ** 2 for x in xs) / max(1, len(xs) - 1)) ** 0.5
             row.append(f"{m:.1f}{f' ± {sd:.1f}' if len(xs) > 1 else ''} (n={len(xs)}, {sum(n)} rollouts)")
@@ -1438,7 +1462,7 @@ def results_table(folder: str = "results", rows: str = "all") -> str:
 
 
 def cmd_table(a) -> int:
-    print(results_table(a.results, a.rows))
+    print(results_table(a.results, a.rows, a.by_task))
     return 0
 
 
@@ -1767,6 +1791,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--results", default="results")
     q.add_argument("--rows", default="all", choices=TABLE_ROWS,
                    help="today: results evaluated with eval's default sampler and actions per chunk; earlier: the rest")
+    q.add_argument("--by-task", default=None, choices=list(sim.SUITES), metavar="SUITE",
+                   help="that suite's rows task by task, each task pooled like a cell (and the row's mean)")
 
     q = sub.add_parser("compare", help="two evaluations on the same initial states, rollout by rollout")
     q.add_argument("a", help="a run folder (its eval-<seed>.json files) or an eval / result JSON file")

@@ -1841,6 +1841,29 @@ def test_ssi_ddp_smoke_two_gloo_processes(_ssi_tiny_run):
     assert ck["step"] == 4
 
 
+def test_ssi_results_table_by_task_pools_each_task_like_its_cell(tmp_path):
+    today = {"sampler": ssi.TrainConfig().sampler, "action_steps": ssi.preset_fields("cpu")["action_steps"],
+             "suite": "goal", "variant": "dp", "commit": "abc"}
+    names = [t.name for t in sim.SUITES["goal"]]
+
+    def put(seed: int, eval_seed: int, episodes: int, first: float, **extra) -> None:
+        tasks = {n: (first if i == 0 else 0.5) for i, n in enumerate(names[:extra.get("n_tasks", len(names))])}
+        ssi.write_result({**today, "seed": seed, "eval_seed": eval_seed, "episodes": episodes, "tasks": tasks,
+                          "mean": sum(tasks.values()) / len(tasks), **extra}, str(tmp_path))
+
+    put(0, 0, 20, 1.0)
+    put(0, 1, 10, 0.4)    # pooled with eval seed 0 by episodes: (20 × 1.0 + 10 × 0.4) / 30 = 0.8
+    put(1, 0, 20, 0.0)
+    put(0, 0, 20, 0.9, n_tasks=2)
+    rows = ssi.results_table(str(tmp_path), by_task="goal").splitlines()
+    assert rows[0] == "| setting | variant | " + " | ".join(n.removeprefix("goal_") for n in names) + " | mean |"
+    assert rows[2] == "| defaults | dp | 40.0 | " + "50.0 | " * (len(names) - 1) + "49.0 |"
+    assert rows[3] == "| 2 tasks | dp | 90.0 | 50.0 | " + "— | " * (len(names) - 2) + "70.0 |"
+    # the mean column is the suite's cell of the plain table
+    assert "| defaults | dp | 49.0 ± 5.7 (n=2, 500 rollouts) |" in ssi.results_table(str(tmp_path))
+    assert ssi.results_table(str(tmp_path), by_task="object").startswith("no object results in ")
+
+
 def test_ssi_results_table_marks_missing_cells(tmp_path):
     # results as eval writes them today: with their sampler and actions per chunk
     today = {"sampler": ssi.TrainConfig().sampler, "action_steps": ssi.preset_fields("cpu")["action_steps"],
