@@ -1813,10 +1813,15 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return COMMANDS[args.cmd](args) or 0
+        rc = COMMANDS[args.cmd](args) or 0
+        sys.stdout.flush()  # inside the try, so a closed pipe is caught here and not at interpreter exit
+        return rc
     except ValueError as e:  # bad input found past argparse: one line, exit 2
         print(f"ssi.py {args.cmd}: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader left early (`ssi.py compare … | head`): stop quietly, as Unix tools do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
 
 
 if __name__ == "__main__":

@@ -1614,6 +1614,16 @@ def test_ssi_bad_choice_names_valid_choices(tmp_path):
     assert all(s in r.stderr for s in sim.SUITES)
 
 
+def test_ssi_output_into_a_closed_pipe_stops_quietly():
+    # `ssi.py table | head -1`: the reader is gone before the table is written
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    p = subprocess.Popen([sys.executable, os.path.join(ROOT, "ssi.py"), "table"], cwd=ROOT, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p.stdout.close()
+    err = p.stderr.read()
+    assert p.wait(timeout=120) == 1 and "Traceback" not in err and "BrokenPipeError" not in err, err
+
+
 def test_ssi_end_to_end_train_and_eval(_ssi_tiny_run):
     run = _ssi_tiny_run / "runs" / "tiny"
     for f in ("config.json", "depth.pt", "layout.pt", "motion.pt", "planner.pt", "log.jsonl", "loss.png"):
