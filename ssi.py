@@ -1471,13 +1471,26 @@ def cmd_table(a) -> int:
 # rollout. Pairing removes the initial states' own difficulty from the difference's error: the unpaired error of
 # a 2–3-point gap at 600 rollouts each (~2.7 points) is as large as the gaps the paper's ablations report.
 
+def cell_files(path: str) -> list[str]:
+    """A result file and its cell's other evaluation seeds beside it, trained by the same commit (result_path names
+    them apart by '-e<seed>' alone), so a fresh clone pairs whole cells from results/ without their run folders.
+    Any other JSON file (a run folder's eval-<seed>.json) stands alone."""
+    with open(path) as fh:
+        r = json.load(fh)
+    folder, name = os.path.split(path)
+    if not {"suite", "variant", "seed", "commit"} <= r.keys() or name != os.path.basename(result_path(r)):
+        return [path]
+    pattern = re.escape(cell_name(r)) + r"(-e\d+)?-" + re.escape(r.get("train_commit", r["commit"])) + r"\.json"
+    return sorted(os.path.join(folder, f) for f in os.listdir(folder or ".") if re.fullmatch(pattern, f))
+
+
 def evaluations(path: str) -> dict[int, dict]:
     """The evaluations at `path` by evaluation seed: a run folder's eval-<seed>.json (eval's default sampler and
-    actions per chunk), or one eval or result JSON file."""
+    actions per chunk), one eval JSON file, or a result file with its cell's other evaluation seeds (cell_files)."""
     if os.path.isdir(path):
         files = [os.path.join(path, f) for f in sorted(os.listdir(path)) if re.fullmatch(r"eval-\d+\.json", f)]
     elif os.path.isfile(path) and path.endswith(".json"):
-        files = [path]
+        files = cell_files(path)
     else:
         raise ValueError(f"{path}: neither a run folder nor an eval JSON file (runs are made by python ssi.py train)")
     out = {}
@@ -1795,7 +1808,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="that suite's rows task by task, each task pooled like a cell (and the row's mean)")
 
     q = sub.add_parser("compare", help="two evaluations on the same initial states, rollout by rollout")
-    q.add_argument("a", help="a run folder (its eval-<seed>.json files) or an eval / result JSON file")
+    q.add_argument("a", help="a run folder (its eval-<seed>.json files), an eval JSON file, or a result file "
+                             "(with its cell's other evaluation seeds in the same folder)")
     q.add_argument("b", help="the same, for the planner A is compared with")
 
     q = sub.add_parser("bench", help="speed of the modules and of one chunk end to end")

@@ -1989,6 +1989,29 @@ def test_ssi_compare_pairs_rollouts_by_initial_state(tmp_path, capsys):
         assert len(err) == 1 and needle in err[0], err
 
 
+def test_ssi_compare_pools_a_result_file_with_its_cells_other_evaluation_seeds(tmp_path):
+    # a fresh clone has results/ but no run folders: a result file stands for its whole cell
+    def put(variant, eval_seed, won, commit="abc", **extra):
+        return ssi.write_result({"suite": "goal", "variant": variant, "seed": 2, "eval_seed": eval_seed,
+                                 "commit": commit, "mean": won.count("1") / len(won), "episodes": len(won),
+                                 "rollouts": {"t1": won}, **extra}, str(tmp_path))
+
+    a = put("ssi", 0, "1100")
+    put("ssi", 1, "1110")
+    put("ssi", 2, "0000", commit="def")    # another training of the cell: not pooled with abc's
+    put("ssi", 1, "1111", steps=100)       # another setting
+    b = put("dp", 1, "0110")
+    put("dp", 0, "1000")
+    assert sorted(ssi.evaluations(a)) == [0, 1] and sorted(ssi.evaluations(b)) == [0, 1]
+    table = ssi.compare_table(a, b)
+    assert "| 0 | 4 | 50.0% | 25.0% | +25.0 |" in table and "| 1 | 4 | 75.0% | 50.0% | +25.0 |" in table
+    assert "| all | 8 | 62.5% | 37.5% | +25.0 |" in table
+    # an eval JSON under another name (a run folder's eval-0.json) stays one evaluation
+    other = tmp_path / "eval-0.json"
+    other.write_text(open(a).read())
+    assert list(ssi.evaluations(str(other))) == [0]
+
+
 def test_ssi_success_table_gives_the_rollout_standard_error():
     table = ssi.success_table({"tasks": {"a": 0.4, "b": 0.6}, "mean": 0.5, "episodes": 10})
     assert table.splitlines()[-1] == "20 rollouts; standard error of the mean ±11.2 points"
