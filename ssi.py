@@ -21,6 +21,7 @@ Library use:
     targets = target_actions(ep["actions"], ep["proprio"])   # (T, 7): the tool positions the deltas commanded
 """
 import argparse
+import fcntl
 import functools
 import hashlib
 import json
@@ -152,6 +153,23 @@ def atomic_write_bytes(data: bytes, path: str) -> None:
 
 def atomic_write_text(text: str, path: str) -> None:
     atomic_write_bytes(text.encode(), path)
+
+
+def build_once(path: str, build) -> bool:
+    """Call build(), which writes `path`, unless `path` exists. Two trainings started side by side share the
+    perception modules and SSI caches: the second waits on a lock file beside `path` while the first builds it,
+    then reuses it, instead of spending the same minutes again. Returns whether this process built it."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path + ".lock", "a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"waiting for another process to build {path}", flush=True)
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        if os.path.exists(path):
+            return False
+        build()
+        return True
 
 
 def load_file(path: str, what: str = "file"):
@@ -924,11 +942,13 @@ def held_out(tc: TrainConfig) -> int:
 def run_perception_stage(stage: str, tc: TrainConfig, cfgs: dict, data: str, tasks: list[int], device) -> None:
     pdir = perception_dir(tc, tasks, data)
     path = os.path.join(pdir, f"{stage}.pt")
-    if os.path.exists(path):
+    if not build_once(path, lambda: train_perception_stage(stage, tc, cfgs, data, tasks, device, path)):
         print(f"{stage}: reusing {path}")
-        return
-    os.makedirs(pdir, exist_ok=True)
-    log = RunLog(os.path.join(pdir, "log.jsonl"))
+
+
+def train_perception_stage(stage: str, tc: TrainConfig, cfgs: dict, data: str, tasks: list[int], device,
+                           path: str) -> None:
+    log = RunLog(os.path.join(os.path.dirname(path), "log.jsonl"))
     n_test = held_out(tc)
     train_files = demo_files(data, tc.suite, tasks, tc.perception_demos - n_test)
     test_files = demo_files(data, tc.suite, tasks, n_test, skip=tc.perception_demos - n_test) if n_test else \
@@ -1036,10 +1056,12 @@ def cmd_train(a) -> int:
         cache_path = os.path.join(perception_dir(tc, tasks, data),
                                   f"ssi{CACHE_VERSION}-{sampling_of(tc.variant) if ssi_on else 'rgb'}"
                                   f"-d{tc.demos}-s{tc.seed}-{pcfg.image_size}-{files_key(files)}.pt")
-        if rank == 0 and not os.path.exists(cache_path):
+        def build_cache():
             composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if ssi_on else None
             atomic_save(build_ssi_cache(composer, files, tc.suite, pcfg, device, tc.seed, tc.text_backend),
                         cache_path)
+        if rank == 0:
+            build_once(cache_path, build_cache)
         barrier()
         cache = load_file(cache_path, "SSI cache")
         if tc.actions == "target":   # the cache keeps the recorded deltas: every variant and seed shares it

@@ -3,6 +3,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported anywhere
 import dataclasses
+import fcntl
 import hashlib
 import io
 import json
@@ -11,6 +12,7 @@ import random
 import subprocess
 import sys
 import tempfile
+import threading
 
 import cv2
 import mujoco
@@ -1840,6 +1842,24 @@ def test_ssi_two_processes_saving_one_file_at_once_both_land_whole(tmp_path):
     x = torch.load(path, weights_only=True)["x"]
     assert x.numel() == 1_000_000 and float(x[0]) in (1.0, 2.0) and bool((x == x[0]).all())
     assert sorted(os.listdir(tmp_path)) == ["cache.pt", "cache.pt.ready1", "cache.pt.ready2"]
+
+
+def test_ssi_build_once_waits_for_the_builder_then_reuses_its_file(tmp_path):
+    # a second training started beside the first must not train the same perception module or SSI cache again
+    path, calls = str(tmp_path / "motion.pt"), []
+    with open(path + ".lock", "a") as builder:   # another open file: flock treats it as another process
+        fcntl.flock(builder, fcntl.LOCK_EX)
+        t = threading.Thread(target=lambda: calls.append(ssi.build_once(path, lambda: calls.append("built again"))))
+        t.start()
+        t.join(0.5)
+        assert t.is_alive() and calls == []
+        ssi.atomic_save({"x": 1}, path)
+    t.join(10)
+    assert calls == [False]
+    fresh = str(tmp_path / "layout.pt")
+    assert ssi.build_once(fresh, lambda: ssi.atomic_save({"x": 2}, fresh)) is True
+    assert ssi.load_file(fresh)["x"] == 2 and ssi.build_once(fresh, lambda: calls.append("built again")) is False
+    assert calls == [False]
 
 
 def test_ssi_ddp_smoke_two_gloo_processes(_ssi_tiny_run):
