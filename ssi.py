@@ -159,6 +159,8 @@ def build_once(path: str, build) -> bool:
     """Call build(), which writes `path`, unless `path` exists. Two trainings started side by side share the
     perception modules and SSI caches: the second waits on a lock file beside `path` while the first builds it,
     then reuses it, instead of spending the same minutes again. Returns whether this process built it."""
+    if os.path.exists(path):   # built already: no lock file to create, so a read-only perception folder still serves
+        return False
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     with open(path + ".lock", "a") as lock:
         try:
