@@ -345,9 +345,17 @@ def module_configs(tc: TrainConfig) -> dict:
     return {"depth": dcfg, "layout": lcfg, "motion": mcfg, "planner": pcfg}
 
 
-def save_config(run: str, tc: TrainConfig, cfgs: dict) -> None:
+def save_config(run: str, tc: TrainConfig, cfgs: dict, resume: bool = False) -> None:
+    path = os.path.join(run, "config.json")
     doc = {"train": asdict(tc), **{k: asdict(v) for k, v in cfgs.items()}, "commit": git_commit()}
-    atomic_write_text(json.dumps(doc, indent=1) + "\n", os.path.join(run, "config.json"))
+    if resume:
+        # a run continued at a later commit keeps the commit it started at (its result files are named for it) and
+        # lists the commits it was continued at, so a run trained across commits says so
+        with open(path) as f:
+            old = json.load(f)
+        doc["commit"] = old.get("commit", "nogit")
+        doc["resumed_at"] = old.get("resumed_at", []) + [git_commit()]
+    atomic_write_text(json.dumps(doc, indent=1) + "\n", path)
 
 
 def load_config(run: str) -> tuple[TrainConfig, dict]:
@@ -1032,7 +1040,7 @@ def cmd_train(a) -> int:
     t_start = time.time()
     if rank == 0:
         os.makedirs(run, exist_ok=True)
-        save_config(run, tc, cfgs)
+        save_config(run, tc, cfgs, a.resume)
         for stage in stages:
             if stage == "collect":
                 kept, tried = collect(tc.suite, tc.robot, tasks, max(tc.perception_demos, tc.demos), data,
