@@ -346,15 +346,15 @@ def module_configs(tc: TrainConfig) -> dict:
 
 
 def save_config(run: str, tc: TrainConfig, cfgs: dict, resume: bool = False) -> None:
-    path = os.path.join(run, "config.json")
-    doc = {"train": asdict(tc), **{k: asdict(v) for k, v in cfgs.items()}, "commit": git_commit()}
+    path, commit = os.path.join(run, "config.json"), git_commit()
+    doc = {"train": asdict(tc), **{k: asdict(v) for k, v in cfgs.items()}, "commit": commit}
     if resume:
         # a run continued at a later commit keeps the commit it started at (its result files are named for it) and
         # lists the commits it was continued at, so a run trained across commits says so
         with open(path) as f:
             old = json.load(f)
         doc["commit"] = old.get("commit", "nogit")
-        doc["resumed_at"] = old.get("resumed_at", []) + [git_commit()]
+        doc["resumed_at"] = old.get("resumed_at", []) + [commit]
     atomic_write_text(json.dumps(doc, indent=1) + "\n", path)
 
 
