@@ -1698,7 +1698,7 @@ def test_ssi_resume_continues_where_it_stopped(_ssi_tiny_run):
     assert r.returncode == 0, r.stderr[-3000:]
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["commit"] == "0started" and cfg["resumed_at"] == [ssi.git_commit()]
-    (run / "config.json").write_text(json.dumps({**cfg, "commit": ssi.git_commit()}))   # later tests see a plain run
+    (run / "config.json").write_text(json.dumps({**cfg, "commit": ssi.git_commit()}))   # later tests name result files for this commit
     after = ssi.load_file(str(run / "checkpoint.pt"))
     assert after["step"] == 30 and after["ema_updates"] == before["ema_updates"] + 10
     steps = [row["step"] for row in ssi.RunLog(str(run / "log.jsonl")).rows() if row.get("stage") == "planner"]
