@@ -28,6 +28,8 @@ Public API
 obs is a dict of float32 tensors; only the enabled modalities are needed:
     "rgb" (B, To, V, 3, H, W) in [0, 1]   "depth" (B, To, V, C, h, w)   "layout" (B, To, V, 1, h, w) in [0, 1]
     "tracks" (B, To, V, N, H', 2) (x, y) in [0, 1]   "proprio" (B, To, d_p)
+    "state" (B, To, state_dim): privileged low-dim object state (the ceiling of perfect perception, robomimic's
+    "low-dim" setting), min-max normalised and fed to the U-Net beside proprio
     "text" (B, To, text_dim): one frozen vector for the instruction (ATM's policy takes BERT's pooled output; ssi.py
     passes the mean of its word tokens), repeated per step; min-max normalised like proprio
 Image inputs of any resolution are resized to the config's size (a no-op when the caller caches at that size).
@@ -66,6 +68,7 @@ class PlannerConfig:
     action_dim: int = 7
     proprio_dim: int = 9                 # 0 = no proprio; the lead sets the simulator's size
     text_dim: int = 64                   # instruction vector; 0 = no instruction input (single-task use)
+    state_dim: int = 0                   # privileged object state; 0 = none (every variant but the state ceiling)
     use_rgb: bool = True
     use_depth: bool = True
     use_layout: bool = True
@@ -140,8 +143,8 @@ class PlannerConfig:
     def __post_init__(self):
         self.down_dims, self.betas = tuple(self.down_dims), tuple(self.betas)
         checks = [
-            (self.use_rgb or self.use_depth or self.use_layout or self.use_tracks,
-             "at least one of use_rgb/use_depth/use_layout/use_tracks must be True"),
+            (self.use_rgb or self.use_depth or self.use_layout or self.use_tracks or self.state_dim > 0,
+             "at least one of use_rgb/use_depth/use_layout/use_tracks must be True, or state_dim > 0"),
             (self.width % self.heads == 0, f"width {self.width} must be divisible by heads {self.heads}"),
             (self.horizon % 2 ** (len(self.down_dims) - 1) == 0,
              f"horizon {self.horizon} must be divisible by 2**(len(down_dims)-1) = {2 ** (len(self.down_dims) - 1)}"),
@@ -406,20 +409,24 @@ class DAP(nn.Module):
         self.register_buffer("proprio_offset", torch.zeros(cfg.proprio_dim))
         self.register_buffer("text_scale", torch.ones(cfg.text_dim))
         self.register_buffer("text_offset", torch.zeros(cfg.text_dim))
+        self.register_buffer("state_scale", torch.ones(cfg.state_dim))
+        self.register_buffer("state_offset", torch.zeros(cfg.state_dim))
 
     @property
     def s_dim(self) -> int:
         c = self.cfg
-        return c.n_obs_steps * (c.width + (c.width if c.text_dim else 0) + c.proprio_dim)
+        return c.n_obs_steps * (c.width + (c.width if c.text_dim else 0) + c.proprio_dim + c.state_dim)
 
     # ---- normaliser
     @torch.no_grad()
     def set_normalizer(self, actions: torch.Tensor, proprio: torch.Tensor | None = None,
-                       text: torch.Tensor | None = None) -> None:
-        """Fit min-max -> [-1, 1] on all training actions (..., action_dim), proprio (..., proprio_dim) and
-        instruction vectors (..., text_dim)."""
+                       text: torch.Tensor | None = None, state: torch.Tensor | None = None) -> None:
+        """Fit min-max -> [-1, 1] on all training actions (..., action_dim), proprio (..., proprio_dim),
+        instruction vectors (..., text_dim) and privileged states (..., state_dim)."""
         pairs = [("action", actions, self.cfg.action_dim)]
-        for name, x, d in [("proprio", proprio, self.cfg.proprio_dim), ("text", text, self.cfg.text_dim)]:
+        c = self.cfg
+        for name, x, d in [("proprio", proprio, c.proprio_dim), ("text", text, c.text_dim),
+                           ("state", state, c.state_dim)]:
             if d:
                 if x is None:
                     raise ValueError(f"set_normalizer: {name} (N, {d}) is required")
@@ -459,6 +466,8 @@ class DAP(nn.Module):
             out["text"] = (c.text_dim,)
         if c.proprio_dim:
             out["proprio"] = (c.proprio_dim,)
+        if c.state_dim:
+            out["state"] = (c.state_dim,)
         return out
 
     def check_obs(self, obs: dict, batched: bool = True) -> None:
@@ -480,7 +489,7 @@ class DAP(nn.Module):
 
     # ---- fusion
     def encode(self, obs: dict) -> torch.Tensor:
-        """obs (see module docstring) -> s_t (B, To·(width + proprio_dim))."""
+        """obs (see module docstring) -> s_t (B, s_dim)."""
         self.check_obs(obs)
         c = self.cfg
         To, w = c.n_obs_steps, c.width
@@ -512,6 +521,8 @@ class DAP(nn.Module):
             s = torch.cat([s, instr.reshape(B, To, w)], dim=-1)
         if c.proprio_dim:
             s = torch.cat([s, obs["proprio"].float() * self.proprio_scale + self.proprio_offset], dim=-1)
+        if c.state_dim:
+            s = torch.cat([s, obs["state"].float() * self.state_scale + self.state_offset], dim=-1)
         return s.reshape(B, -1)
 
     # ---- diffusion
@@ -616,17 +627,17 @@ class EMA:
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         d = self.decay()
-        for e, p in zip(self.model.parameters(), model.parameters()):
-            e.lerp_(p.detach(), 1 - d)
-        for e, b in zip(self.model.buffers(), model.buffers()):
-            e.copy_(b)
+        # one multi-tensor op each, not one op per tensor: the planner has ~180 of them
+        torch._foreach_lerp_(list(self.model.parameters()), [p.detach() for p in model.parameters()], 1 - d)
+        torch._foreach_copy_(list(self.model.buffers()), list(model.buffers()))
         self.updates += 1
 
 
 def make_optimizer(model: DAP, total_steps: int) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
-    """AdamW (the config's lr, betas, weight decay) with linear warm-up then cosine decay to 0 over total_steps."""
+    """AdamW (the config's lr, betas, weight decay) with linear warm-up then cosine decay to 0 over total_steps.
+    The fused kernel: one pass over all parameters instead of a chain of multi-tensor ops, ~5× cheaper a step."""
     c = model.cfg
-    opt = torch.optim.AdamW(model.parameters(), lr=c.lr, betas=c.betas, weight_decay=c.weight_decay)
+    opt = torch.optim.AdamW(model.parameters(), lr=c.lr, betas=c.betas, weight_decay=c.weight_decay, fused=True)
     warm = min(c.warmup, max(total_steps // 10, 1))   # a short run still gets most of its steps at a useful lr
 
     def factor(step: int) -> float:
@@ -724,6 +735,8 @@ def synthetic_obs(cfg: PlannerConfig, batch: int, generator: torch.Generator | N
         obs["text"] = r(B, To, cfg.text_dim)
     if cfg.proprio_dim:
         obs["proprio"] = r(B, To, cfg.proprio_dim)
+    if cfg.state_dim:
+        obs["state"] = r(B, To, cfg.state_dim)
     return obs
 
 

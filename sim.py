@@ -19,6 +19,9 @@ Observation: {"rgb": (V, H, W, 3) uint8 (views agentview, eye_in_hand; (0, H, W,
 "proprio": (PROPRIO_DIM,) float32, "instruction": str}. The proprio layout is the same for every robot so one policy
 can be trained across embodiments: tool position in the world frame (3), tool orientation as the first two columns of
 its rotation matrix (6), gripper opening in metres (1), arm joint positions zero-padded to 7 (7) -> PROPRIO_DIM = 17.
+Privileged state (env.state(), robomimic's "low-dim" objects; the planner's `state` ceiling reads it, no policy
+otherwise): per movable scene object in Task.scene order its position (3) and rotation columns 0-1 (6), zero-padded
+to STATE_OBJECTS objects, then the drawer opening (1) -> STATE_DIM = 55, the same for every suite.
 
 Suites (LIBERO's spirit): spatial (two identical red cubes, the instruction picks one by relation), object (pick the
 X, place it in the basket), goal (one scene, ten goals), long (ten two-stage tasks). Success = all goal predicates:
@@ -30,6 +33,7 @@ short arm reaches the whole table), ur5, xarm7, kinova, viperx, hand (a floating
 
 Public API
     SUITES: dict suite -> list[Task] (.name, .instruction, .objects)   ROBOTS: list[str]   PROPRIO_DIM = 17
+    STATE_DIM = 55;  env.state() -> (STATE_DIM,) float32, the privileged object state
     env = make_env(suite, task, robot="panda", image_size=128, seed=0, render=True, cameras=None, max_steps=None)
     obs, info = env.reset(seed=None);  obs, reward, terminated, truncated, info = env.step(action)
     env.expert_action() -> (7,) float32;  env.success() -> bool;  env.proprio() -> (17,) float32
@@ -81,6 +85,8 @@ class SimConfig:
 
 CFG = SimConfig()
 PROPRIO_DIM = 17
+STATE_OBJECTS = 6                # the most movable objects of any task
+STATE_DIM = 9 * STATE_OBJECTS + 1
 START_POS = (0.46, 0.0, 0.32)   # every robot starts with its tool here, pointing down
 
 
@@ -828,6 +834,19 @@ class Env:
         grip = torch.tensor([float(d.qpos[self._fadr[0]] + d.qpos[self._fadr[1]])], dtype=torch.float64)
         return torch.cat([p, R[:, 0], R[:, 1], grip, joints]).float()
 
+    def state(self) -> torch.Tensor:
+        """(STATE_DIM,) privileged state: each movable object's position and rotation columns 0-1 (Task.scene
+        order, zero-padded to STATE_OBJECTS), then the drawer opening in metres (0 without a cabinet)."""
+        out = torch.zeros(STATE_DIM, dtype=torch.float64)
+        keys = [o.key for o in self.task.scene if o.kind != "cabinet"]
+        for i, key in enumerate(keys):
+            b = self._body[key]
+            R = torch.tensor(self.data.xmat[b].tolist(), dtype=torch.float64).view(3, 3)
+            out[9 * i:9 * i + 9] = torch.cat([self._pos(key), R[:, 0], R[:, 1]])
+        if self._drawer_adr is not None:
+            out[-1] = self._drawer_q()
+        return out.float()
+
     def label_groups(self) -> list:
         """[(phrase, geom ids)] for every scene object (the cabinet splits into cabinet and drawer) + gripper."""
         gb = self.model.geom_bodyid.tolist()
@@ -1061,12 +1080,13 @@ def make_env(suite: str, task, robot: str = "panda", image_size: int = 128, seed
 def record_episode(env: Env, seed: int, labels: bool = False) -> dict:
     """Roll out the scripted expert from reset(seed) and return one episode in the contracts.md format."""
     obs, _ = env.reset(seed=seed)
-    rgb, proprio, actions, lab = [], [], [], []
+    rgb, proprio, state, actions, lab = [], [], [], [], []
     groups = env.label_groups() if labels else None
     while True:
         a = env.expert_action()
         rgb.append([encode_png(f) for f in obs["rgb"]])
         proprio.append(obs["proprio"])
+        state.append(env.state())
         actions.append(a)
         if labels:
             lab.append((frame_labels(env.model, env.data, env.renderer, env.cameras, groups),
@@ -1076,7 +1096,7 @@ def record_episode(env: Env, seed: int, labels: bool = False) -> dict:
             break
     ep = {"suite": env.suite, "task": env.task.name, "instruction": env.task.instruction, "robot": env.robot,
           "seed": seed, "success": bool(info["success"]), "cameras": list(env.cameras), "image_size": env.image_size,
-          "rgb": rgb, "proprio": torch.stack(proprio), "actions": torch.stack(actions), "objects": list(env.task.objects)}
+          "rgb": rgb, "proprio": torch.stack(proprio), "state": torch.stack(state), "actions": torch.stack(actions), "objects": list(env.task.objects)}
     if labels:
         ep["labels"] = stack_labels([{**f, **p} for f, p in lab], env.model, env.cameras, groups)
     return ep

@@ -43,8 +43,14 @@ import planner
 import sim
 
 # The planner's inputs per variant (paper Table I and the ablations); "uniform" is the full model whose ICMP query
-# points are all uniform (no hybrid sampling).
-VARIANT_INPUTS = {**planner.VARIANTS, "uniform": planner.VARIANTS["ssi"]}
+# points are all uniform (no hybrid sampling). Two rungs of a ceiling ladder sit above them: "state" reads the
+# simulator's privileged object state and no image (the ceiling of perfect perception), and "replay" trains nothing:
+# it replays each demonstration's recorded actions from that demonstration's own initial state (what the simulator's
+# determinism allows), its planner config unused.
+VARIANT_INPUTS = {**planner.VARIANTS, "uniform": planner.VARIANTS["ssi"],
+                  "state": dict(use_rgb=False, use_depth=False, use_layout=False, use_tracks=False,
+                                state_dim=sim.STATE_DIM),
+                  "replay": planner.VARIANTS["dp"]}
 VARIANTS = tuple(VARIANT_INPUTS)
 PRESETS = ("cpu", "paper")
 # Demonstration seeds live in [0, EVAL_SEED_BASE); evaluation seeds start at EVAL_SEED_BASE, so no rollout ever
@@ -322,6 +328,9 @@ class TrainConfig:
                                     # noise, not the step count), DDPM-100 (its simulation setting) ssi 76.2% at
                                     # 2.7× the time
     checkpoint_every: int = 500
+    curve_every: int = 0            # every N planner steps, the success of the EMA weights on curve_episodes fixed
+    curve_episodes: int = 4         # held-out initial states per task (CURVE_SEED), as Diffusion Policy evaluates its
+                                    # checkpoints: success.png shows whether a planner is still learning; 0 = off
     text_backend: str = "hash"
 
     def __post_init__(self):
@@ -485,6 +494,29 @@ def plot_losses(log: RunLog, path: str) -> None:
         cv2.polylines(img, [line], False, (40, 90, 200), 1, cv2.LINE_AA)
         cv2.putText(img, f"{stage}: log10 loss {ys.max():.2f} .. {ys.min():.2f}", (30, ph * k + 14),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".png", img)
+    atomic_write_bytes(buf.tobytes(), path)
+
+
+def plot_success(log: RunLog, path: str) -> None:
+    """The learning curve's points (log rows of stage "curve") as success (0-100%) against planner steps."""
+    import cv2
+    pts = [(r["step"], r["success"]) for r in log.rows() if r.get("stage") == "curve"]
+    if not pts:
+        return
+    pw, ph, x0, y0 = 360, 220, 40, 20
+    img = torch.full((ph, pw, 3), 255, dtype=torch.uint8).numpy()
+    last = max(p[0] for p in pts)
+    xy = [(x0 + round(s / last * (pw - x0 - 15)), ph - y0 - round(v * (ph - 2 * y0))) for s, v in pts]
+    for v in (0.0, 0.5, 1.0):
+        y = ph - y0 - round(v * (ph - 2 * y0))
+        cv2.line(img, (x0, y), (pw - 15, y), (220, 220, 220), 1)
+        cv2.putText(img, f"{100 * v:.0f}%", (4, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.polylines(img, [torch.tensor(xy).numpy().reshape(-1, 1, 2)], False, (40, 90, 200), 1, cv2.LINE_AA)
+    for p in xy:
+        cv2.circle(img, p, 2, (40, 90, 200), -1)
+    cv2.putText(img, f"success on held-out states, steps 0..{last}", (x0, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                (0, 0, 0), 1, cv2.LINE_AA)
     ok, buf = cv2.imencode(".png", img)
     atomic_write_bytes(buf.tobytes(), path)
 
@@ -726,15 +758,29 @@ def sampling_figures(files: list[tuple[str, int]], tc: TrainConfig, n_query: int
 @torch.no_grad()
 def build_ssi_cache(composer: PerceptionComposer | None, files: list[tuple[str, int]], suite: str, pcfg, device,
                     seed: int, text_backend: str = "hash") -> dict:
-    """composer None: a planner that reads no SSI signal (the dp variant) gets RGB, proprio and actions only."""
+    """composer None: a planner that reads no SSI signal (the dp variant) gets RGB, proprio and actions only; one
+    that reads no image either (the state variant) gets no frames, and the privileged state."""
     from tqdm import tqdm
     import torch.nn.functional as F
     g = torch.Generator().manual_seed(seed + 4)
-    keys = ("rgb", "proprio", "actions", "text") + (("depth", "boxes", "scores", "tracks") if composer else ())
+    images = composer is not None or pcfg.use_rgb
+    keys = ("proprio", "actions", "text") + (("rgb",) if images else ()) + (("state",) if pcfg.state_dim else ()) \
+        + (("depth", "boxes", "scores", "tracks") if composer else ())
     parts = {k: [] for k in keys}
     lengths = []
     for path, task in tqdm(files, desc="SSI cache", unit="ep"):
         ep = load_file(path, "episode")
+        if pcfg.state_dim:
+            if "state" not in ep:
+                raise ValueError(f"episode {path} has no privileged state (recorded by an older sim.py); collect "
+                                 f"the demonstrations again into an empty --data folder")
+            parts["state"].append(ep["state"])
+        parts["proprio"].append(ep["proprio"])
+        parts["actions"].append(ep["actions"])
+        parts["text"].append(instruction_vector(ep["instruction"], text_backend)[None])   # one per episode
+        lengths.append(len(ep["actions"]))
+        if not images:
+            continue
         rgb = sim.decode_rgb(ep)
         phrases = task_phrases(suite, task)
         for i in range(0, len(rgb), 32):
@@ -749,10 +795,6 @@ def build_ssi_cache(composer: PerceptionComposer | None, files: list[tuple[str, 
             parts["boxes"].append(out["boxes"].cpu())
             parts["scores"].append(out["scores"].cpu())
             parts["tracks"].append(out["tracks"].half().cpu())
-        parts["proprio"].append(ep["proprio"])
-        parts["actions"].append(ep["actions"])
-        parts["text"].append(instruction_vector(ep["instruction"], text_backend)[None])   # one per episode
-        lengths.append(len(rgb))
     if composer is not None:                                                # tasks name different numbers of objects
         k = max(b.shape[2] for b in parts["boxes"])
         parts["boxes"] = [torch.cat([b, b.new_zeros(*b.shape[:2], k - b.shape[2], 4)], 2) for b in parts["boxes"]]
@@ -775,7 +817,7 @@ def shift_images(x: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
 
 
-def planner_obs(rgb, dep, boxes, scores, tracks, proprio, text, pcfg, image_size: int) -> dict:
+def planner_obs(rgb, dep, boxes, scores, tracks, proprio, text, pcfg, image_size: int, state=None) -> dict:
     """Cached SSI pieces (…, V, …) with any leading dims → the planner's obs dict; the layout map is painted from
     the boxes at 4× the planner's layout resolution and area-pooled (a box's coverage, not its pixel centres)."""
     import torch.nn.functional as F
@@ -793,6 +835,8 @@ def planner_obs(rgb, dep, boxes, scores, tracks, proprio, text, pcfg, image_size
     if pcfg.text_dim:
         obs["text"] = text.float()
     obs["proprio"] = proprio.float()
+    if pcfg.state_dim:
+        obs["state"] = state.float()
     return obs
 
 
@@ -812,12 +856,12 @@ def planner_batch(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig, g: torc
     past = raw >= length[:, None]
     hold = slice(3, 6) if tc.actions == "target" else slice(0, 6)   # a target holds the last one's position
     a[..., hold] = a[..., hold].masked_fill(past[..., None], 0.0)
-    rgb = cache["rgb"][o].float() / 255
+    rgb = cache["rgb"][o].float() / 255 if "rgb" in cache else None
     dep, boxes, scores, tracks = None, None, None, None
     if "depth" in cache:
         dep, tracks = cache["depth"][o], cache["tracks"][o].float()
         boxes, scores = cache["boxes"][o].clone(), cache["scores"][o].clone()
-    if augment:
+    if augment and rgb is not None:
         B, V = len(idx), cache["rgb"].shape[1]
         shift = (torch.rand(B, 1, V, 2, generator=g) * 2 - 1) * tc.shift           # one shift per sample and view
         per = shift.expand(B, To, V, 2).reshape(-1, 2)
@@ -831,7 +875,8 @@ def planner_batch(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig, g: torc
         gain = 1 + (torch.rand(B, 1, V, 1, 1, 1, generator=g) * 2 - 1) * 0.2        # brightness jitter
         rgb = (rgb * gain).clamp(0, 1)
     text = cache["text"][ep][:, None].expand(-1, To, -1)
-    obs = planner_obs(rgb, dep, boxes, scores, tracks, cache["proprio"][o], text, pcfg, cache["image_size"])
+    obs = planner_obs(rgb, dep, boxes, scores, tracks, cache["proprio"][o], text, pcfg, cache["image_size"],
+                      cache["state"][o] if "state" in cache else None)
     return {k: v.to(device) for k, v in obs.items()}, a.to(device)
 
 
@@ -856,13 +901,15 @@ def barrier() -> None:
         dist.barrier()
 
 
-def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: RunLog, resume: bool):
+def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: RunLog, resume: bool,
+                  composer: "PerceptionComposer | None" = None):
+    """The DAP's training loop; with tc.curve_every, the learning curve's points (curve_success) on the way."""
     from tqdm import tqdm
     from torch.nn.parallel import DistributedDataParallel
     rank, world = distributed()
     torch.manual_seed(tc.seed)                       # identical initial weights on every rank
     model = planner.DAP(pcfg).to(device)
-    model.set_normalizer(cache["actions"], cache["proprio"], cache["text"])
+    model.set_normalizer(cache["actions"], cache["proprio"], cache["text"], cache.get("state"))
     ema = planner.EMA(model, pcfg.ema_power, pcfg.ema_max)
     opt, sched = planner.make_optimizer(model, tc.steps)
     ckpt = os.path.join(run, "checkpoint.pt")
@@ -913,6 +960,8 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
             bar.set_postfix(loss=f"{avg:.4f}")
         if (step + 1) % tc.checkpoint_every == 0:
             save(step + 1)
+        if rank == 0 and tc.curve_every and tc.curve_episodes and (step + 1) % tc.curve_every == 0:
+            log.write(stage="curve", step=step + 1, success=curve_success(ema.model, tc, composer, device))
     save(tc.steps)
     barrier()
     return ema.model
@@ -1018,7 +1067,7 @@ def cmd_train(a) -> int:
             raise ValueError(f"run folder {run} exists: pass --resume to continue it, or --out for a new run")
         tc = TrainConfig(suite=a.suite, robot=a.robot, tasks=a.tasks, demos=a.demos, variant=a.variant,
                          preset=a.preset, seed=a.seed, actions=a.actions)
-        for field in ("steps", "batch", "perception_demos"):
+        for field in ("steps", "batch", "perception_demos", "curve_every", "curve_episodes"):
             if getattr(a, field):
                 setattr(tc, field, getattr(a, field))
         if a.perception_steps:
@@ -1036,7 +1085,9 @@ def cmd_train(a) -> int:
     data = os.path.join(a.data, f"{tc.suite}_{tc.robot}")
     stages = ["collect", "depth", "layout", "motion", "planner"] if a.stage == "all" else [a.stage]
     if a.stage == "all" and not reads_ssi(cfgs["planner"]):
-        stages = ["collect", "planner"]   # the dp baseline reads RGB + proprio: no perception to train for it
+        stages = ["collect", "planner"]   # dp reads RGB + proprio, state no image: no perception to train for them
+    if tc.variant == "replay":
+        stages = [s for s in stages if s == "collect"] + ["replay"]
     t_start = time.time()
     if rank == 0:
         os.makedirs(run, exist_ok=True)
@@ -1048,6 +1099,10 @@ def cmd_train(a) -> int:
                 print(f"expert success: {kept}/{tried}")
             elif stage in ("depth", "layout", "motion"):
                 run_perception_stage(stage, tc, cfgs, data, tasks, device)
+            elif stage == "replay":   # the run keeps what it replays: each demonstration's seed and actions
+                eps = [load_file(path, "episode") for path, _ in demo_files(data, tc.suite, tasks, tc.demos)]
+                atomic_save({t.name: [(e["seed"], e["actions"]) for e in eps if e["task"] == t.name]
+                             for t in (sim.SUITES[tc.suite][k] for k in tasks)}, os.path.join(run, "replay.pt"))
         if "planner" in stages and reads_ssi(cfgs["planner"]):
             pdir = perception_dir(tc, tasks, data)
             for name in ("depth", "layout", "motion"):
@@ -1063,8 +1118,8 @@ def cmd_train(a) -> int:
         pcfg = cfgs["planner"]
         ssi_on = reads_ssi(pcfg)
         files = demo_files(data, tc.suite, tasks, tc.demos)
-        cache_path = os.path.join(perception_dir(tc, tasks, data),
-                                  f"ssi{CACHE_VERSION}-{sampling_of(tc.variant) if ssi_on else 'rgb'}"
+        reads = sampling_of(tc.variant) if ssi_on else "state" if pcfg.state_dim else "rgb"
+        cache_path = os.path.join(perception_dir(tc, tasks, data), f"ssi{CACHE_VERSION}-{reads}"
                                   f"-d{tc.demos}-s{tc.seed}-{pcfg.image_size}-{files_key(files)}.pt")
         def build_cache():
             composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if ssi_on else None
@@ -1077,9 +1132,12 @@ def cmd_train(a) -> int:
         if tc.actions == "target":   # the cache keeps the recorded deltas: every variant and seed shares it
             cache["actions"] = target_actions(cache["actions"], cache["proprio"])
         log = RunLog(os.path.join(run, "log.jsonl"))
-        train_planner(tc, pcfg, cache, run, device, log, a.resume)
+        curve = tc.curve_every and rank == 0
+        composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if curve and ssi_on else None
+        train_planner(tc, pcfg, cache, run, device, log, a.resume, composer)
         if rank == 0:
             plot_losses(log, os.path.join(run, "loss.png"))
+            plot_success(log, os.path.join(run, "success.png"))
             log.write(stage="train", wall_s=round(time.time() - t_start, 1))
             print(f"trained {run} in {time.time() - t_start:.0f} s; evaluate with: python ssi.py eval --run {run}")
     return 0
@@ -1088,6 +1146,11 @@ def cmd_train(a) -> int:
 def reads_ssi(pcfg) -> bool:
     """False for a planner of RGB and proprio only (dp): it needs no perception module at all."""
     return pcfg.use_depth or pcfg.use_layout or pcfg.use_tracks
+
+
+def reads_images(pcfg) -> bool:
+    """False for the state ceiling: its rollouts need no camera at all."""
+    return pcfg.use_rgb or reads_ssi(pcfg)
 
 
 def sampling_of(variant: str) -> str:
@@ -1103,9 +1166,12 @@ def perceive(composer: PerceptionComposer | None, obs: dict, phrases: list[str],
              text_backend: str = "hash") -> tuple[dict, dict]:
     """One env observation → (the planner's obs step without (B, To) dims, the raw SSI for drawing)."""
     import torch.nn.functional as F
+    text = instruction_vector(obs["instruction"], text_backend).to(device)
+    state = obs["state"].to(device) if pcfg.state_dim else None
+    if not reads_images(pcfg):                                             # state reads no image
+        return planner_obs(None, None, None, None, None, obs["proprio"].to(device), text, pcfg, 0, state), {}
     x = _float_frames(obs["rgb"][None], device)                             # (1, V, 3, H, W)
     rgb = F.interpolate(x[0], size=(pcfg.image_size,) * 2, mode="bilinear", antialias=True)
-    text = instruction_vector(obs["instruction"], text_backend).to(device)
     if not reads_ssi(pcfg):                                                # dp reads RGB + proprio only
         return planner_obs(rgb, None, None, None, None, obs["proprio"].to(device), text, pcfg, x.shape[-1]), {}
     ssi = composer(x, [obs["instruction"]], [phrases], generator=g)
@@ -1203,10 +1269,12 @@ def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig
     phrases = task_phrases(tc.suite, task)
     pcfg, frames, steps = model.cfg, [], 0
     while True:
+        if pcfg.state_dim:   # privileged: the state ceiling's input, read from the simulator
+            obs = {**obs, "state": env.state()}
         if video:
             step, ssi = perceive(composer, obs, phrases, pcfg, g, device, tc.text_backend)
-            frames.append(torch.cat([draw_ssi(obs["rgb"][v], {k: x[v] for k, x in ssi.items()})
-                                     for v in range(obs["rgb"].shape[0])], 1))
+            frames.append(torch.cat([draw_ssi(obs["rgb"][v], {k: x[v] for k, x in ssi.items()}) if ssi
+                                     else obs["rgb"][v] for v in range(obs["rgb"].shape[0])], 1))
             action = policy.act(step)
         else:
             action = policy.act(lambda o=obs: perceive(composer, o, phrases, pcfg, g, device, tc.text_backend)[0])
@@ -1223,34 +1291,80 @@ def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig
     return bool(info["success"]), steps, outcome
 
 
+def replay(env, seed: int, actions: torch.Tensor, video: str | None = None) -> tuple[bool, int, Outcome]:
+    """The replay rung: a demonstration's recorded actions (T, 7) open loop from reset(seed), its own initial state,
+    then holding still (the last gripper command) until the step limit. Returns what rollout() returns."""
+    obs, info = env.reset(seed=seed)
+    outcome, frames, steps = Outcome(env), [], 0
+    while True:
+        if video:
+            frames.append(torch.cat(list(obs["rgb"]), 1))
+        action = actions[steps] if steps < len(actions) else actions[-1] * torch.tensor([0.0] * 6 + [1.0])
+        outcome.observe(env, action)
+        obs, _, terminated, truncated, info = env.step(action)
+        steps += 1
+        if terminated or truncated:
+            break
+    if video:
+        write_video(frames, video)
+    return bool(info["success"]), steps, outcome
+
+
+CURVE_SEED = 999   # the learning curve's initial states: an evaluation seed apart from those eval reports (0, 1, 2)
+
+
+def curve_success(model, tc: TrainConfig, composer: PerceptionComposer | None, device) -> float:
+    """Success of the planner on tc.curve_episodes fixed held-out initial states per task: one learning-curve point."""
+    wins = n = 0
+    for k in task_indices(tc.suite, tc.tasks):
+        env = sim.make_env(tc.suite, k, robot=tc.robot, seed=eval_seed(k, 0, CURVE_SEED), render=reads_images(model.cfg))
+        for i in range(tc.curve_episodes):
+            wins += rollout(env, k, composer, model, tc, eval_seed(k, i, CURVE_SEED), device)[0]
+            n += 1
+        env.close()
+    return wins / n
+
+
 def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sampler: str | None = None,
              action_steps: int | None = None) -> dict:
+    """Rollouts of a trained run on `episodes` initial states per task no demonstration started from (for the
+    replay rung: its first `episodes` demonstrations per task, each from its own initial state)."""
     from tqdm import tqdm
     tc, cfgs = load_config(run)
     sampler = sampler or tc.sampler
     parse_sampler(sampler)
-    composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if reads_ssi(cfgs["planner"]) else None
-    model = planner.DAP(cfgs["planner"])
-    model.load_state_dict(load_file(os.path.join(run, "planner.pt"), "planner weights"))
-    model.to(device).eval()
-    action_steps = action_steps or model.cfg.n_action_steps
-    try:
-        planner.Policy(model, n_action_steps=action_steps)
-    except ValueError as e:
-        raise ValueError(f"--action-steps: {e}") from None
+    pcfg = cfgs["planner"]
+    composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if reads_ssi(pcfg) else None
+    action_steps = action_steps or pcfg.n_action_steps
+    model = replays = None
+    if tc.variant == "replay":
+        replays = load_file(os.path.join(run, "replay.pt"), "replay")
+        episodes = min([episodes] + [len(v) for v in replays.values()])
+    else:
+        model = planner.DAP(pcfg)
+        model.load_state_dict(load_file(os.path.join(run, "planner.pt"), "planner weights"))
+        model.to(device).eval()
+        try:
+            planner.Policy(model, n_action_steps=action_steps)
+        except ValueError as e:
+            raise ValueError(f"--action-steps: {e}") from None
+    render = video or (model is not None and reads_images(pcfg))   # state and replay read no image
     tasks = task_indices(tc.suite, tc.tasks)
     per_task, outcomes, grasp_cm, wins_by_rollout, t0, total_steps = {}, {}, {}, {}, time.time(), 0
     bar = tqdm(total=len(tasks) * episodes, desc=f"eval {tc.suite}", unit="ep")
     for k in tasks:
         name = sim.SUITES[tc.suite][k].name
-        env = sim.make_env(tc.suite, k, robot=tc.robot, image_size=128, seed=eval_seed(k, 0, seed))
+        env = sim.make_env(tc.suite, k, robot=tc.robot, image_size=128, seed=eval_seed(k, 0, seed), render=render)
         won, kinds, grasps = "", dict.fromkeys(Outcome.KINDS, 0), {"success": [], "failed": []}
         for i in range(episodes):
             vid = os.path.join(run, "videos", f"{name}-{i}.mp4") if video and i < 2 else None
             if vid:
                 os.makedirs(os.path.dirname(vid), exist_ok=True)
-            ok, n, outcome = rollout(env, k, composer, model, tc, eval_seed(k, i, seed), device, vid, sampler,
-                                      action_steps)
+            if replays is not None:
+                ok, n, outcome = replay(env, *replays[name][i], vid)
+            else:
+                ok, n, outcome = rollout(env, k, composer, model, tc, eval_seed(k, i, seed), device, vid, sampler,
+                                         action_steps)
             won += "1" if ok else "0"
             kinds[outcome.kind(ok)] += 1
             if outcome.grasp_xy_cm is not None:
@@ -1268,7 +1382,7 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     return {"suite": tc.suite, "robot": tc.robot, "variant": tc.variant, "seed": tc.seed, "eval_seed": seed,
             "demos": tc.demos, "steps": tc.steps, "preset": tc.preset, "sampler": sampler, "episodes": episodes,
             "n_tasks": len(tasks), "actions": tc.actions,
-            "unet": unet_name(cfgs["planner"].down_dims), "grid": cfgs["planner"].grid,
+            "unet": unet_name(pcfg.down_dims), "grid": pcfg.grid,
             "action_steps": action_steps, "perception": perception_name(tc),
             "tasks": per_task, "outcomes": outcomes, "grasp_xy_cm_median": grasp_cm, "rollouts": wins_by_rollout,
             "mean": mean, "wall_s": round(time.time() - t0, 1), "control_steps": total_steps, "run": run,
@@ -1802,6 +1916,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"labelled videos per task for depth/layout/motion (default {TrainConfig.perception_demos})")
     q.add_argument("--perception-steps", type=_positive, default=None,
                    help="training steps of each perception module (default: the config's)")
+    q.add_argument("--curve-every", type=_positive, default=None,
+                   help="every N planner steps, evaluate the EMA weights on a few fixed held-out initial states "
+                        "and plot success.png in the run folder (default: off)")
+    q.add_argument("--curve-episodes", type=_positive, default=None,
+                   help=f"held-out initial states per task for each curve point (default {TrainConfig.curve_episodes})")
 
     q = sub.add_parser("eval", help="roll a trained run out on unseen initial states")
     q.add_argument("--run", required=True)

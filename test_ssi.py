@@ -227,6 +227,15 @@ def test_sim_record_with_labels():
     assert lab["boxes"].shape == (T, 2, len(names), 4) and lab["box_valid"].shape == (T, 2, len(names))
     assert sim.decode_depth(ep).shape == (T, 2, 48, 48) and sim.decode_seg(ep).shape == (T, 2, 48, 48)
     assert lab["body_xpos"].shape == (T, env.model.nbody, 3)
+    # the privileged state: every movable object's pose where the labels put its body, and the drawer's opening
+    movable = [o.key for o in env.task.scene if o.kind != "cabinet"]
+    assert ep["state"].shape == (T, sim.STATE_DIM) and len(movable) <= sim.STATE_OBJECTS
+    for i, key in enumerate(movable):
+        b = env._body[key]
+        assert torch.allclose(ep["state"][:, 9 * i:9 * i + 3], lab["body_xpos"][:, b], atol=1e-5)
+        assert torch.allclose(ep["state"][:, 9 * i + 3:9 * i + 6], lab["body_xmat"][:, b, :, 0], atol=1e-5)
+    assert ep["state"][:, 9 * len(movable):-1].abs().max() == 0                # padding
+    assert ep["state"][0, -1] < 0.01 and ep["state"][-1, -1] > 0.1   # the drawer, closed, then open but for the last step
 
 
 def test_sim_unstable_state_ends_episode_with_warning():
@@ -1248,7 +1257,8 @@ def test_planner_ddim_deterministic_and_ddpm_stochastic():
 # -------------------------------------------------------------------------------------------------------- learning
 def _planner_toy_data(n, g, horizon=8, action_dim=2, via="tracks"):
     """The condition is the direction the tracked points move (right, left, down) — or, via="text", one of three
-    fixed instruction vectors while the points stand still; its chunk is a fixed smooth curve, and for condition 2
+    fixed instruction vectors while the points stand still, or via="state", one of three privileged state vectors
+    and no tracks; its chunk is a fixed smooth curve, and for condition 2
     one of two mirrored curves at random (bimodal). Actions in real units (~0.05)."""
     k = torch.linspace(0, 1, horizon)[:, None]
     d = torch.arange(action_dim)[None].float()
@@ -1260,7 +1270,11 @@ def _planner_toy_data(n, g, horizon=8, action_dim=2, via="tracks"):
     start = torch.rand(n, 1, 1, 4, 1, 2, generator=g) * 0.5 + 0.25
     step = torch.tensor([[0.2, 0.0], [-0.2, 0.0], [0.0, 0.2]])[cond].view(n, 1, 1, 1, 1, 2) * (via == "tracks")
     tracks = (start + step * torch.linspace(0, 1, 16).view(1, 1, 1, 1, 16, 1)).expand(n, 2, 1, 4, 16, 2)
-    obs = {"tracks": tracks.contiguous()}
+    obs = {"tracks": tracks.contiguous()} if via != "state" else {}
+    if via == "state":
+        g3 = torch.Generator().manual_seed(4)
+        obs["state"] = (torch.rand(3, 12, generator=g3)[cond] + 0.01 * torch.randn(n, 12, generator=g3))[:, None] \
+            .expand(n, 2, 12).contiguous()
     if via == "text":
         # three instruction vectors 98% alike, as the suites' instructions (they share most of their words)
         g3 = torch.Generator().manual_seed(3)
@@ -1269,17 +1283,19 @@ def _planner_toy_data(n, g, horizon=8, action_dim=2, via="tracks"):
     return obs, actions, cond, modes
 
 
-@pytest.mark.parametrize("via", ["tracks", "text"])
+@pytest.mark.parametrize("via", ["tracks", "text", "state"])
 def test_planner_learns_conditional_and_bimodal_chunks(via):
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
-    cfg = planner.PlannerConfig.cpu(views=1, use_rgb=False, use_depth=False, use_layout=False, use_tracks=True,
-                                    n_points=4, horizon=8, n_action_steps=4, action_dim=2, proprio_dim=0, width=64,
-                                    heads=4, layers=1, mlp_ratio=2, down_dims=(32, 64), step_embed_dim=32,
-                                    lr=3e-3, warmup=20, text_dim=16 if via == "text" else 0)
+    cfg = planner.PlannerConfig.cpu(views=1, use_rgb=False, use_depth=False, use_layout=False,
+                                    use_tracks=via != "state", n_points=4, horizon=8, n_action_steps=4, action_dim=2,
+                                    proprio_dim=0, width=64, heads=4, layers=1, mlp_ratio=2, down_dims=(32, 64),
+                                    step_embed_dim=32, lr=3e-3, warmup=20, text_dim=16 if via == "text" else 0,
+                                    state_dim=12 if via == "state" else 0)
     model = planner.DAP(cfg)
     obs, actions, _, _ = _planner_toy_data(2048, g, via=via)
-    model.set_normalizer(actions, text=obs["text"][:, 0] if via == "text" else None)
+    model.set_normalizer(actions, text=obs["text"][:, 0] if via == "text" else None,
+                         state=obs["state"][:, 0] if via == "state" else None)
     steps = 250
     opt, sched = planner.make_optimizer(model, total_steps=steps)
     losses = []
@@ -1658,6 +1674,30 @@ def test_ssi_end_to_end_train_and_eval(_ssi_tiny_run):
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and "--action-steps" in lines[0] and "16" in lines[0]
 
+
+
+def test_ssi_ladder_replay_and_state_rungs(_ssi_tiny_run):
+    """replay: the demonstrations' own actions from their own initial states succeed every time (the simulator is
+    deterministic); state: a planner on privileged state trains and rolls out without a camera, and draws its
+    learning curve."""
+    r = _cli(["train", *TINY, "--variant", "replay", "--out", "runs/replay"], _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    r = _cli(["eval", "--run", "runs/replay", "--episodes", "5"], _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((_ssi_tiny_run / "runs" / "replay" / "eval-0.json").read_text())
+    assert res["episodes"] == 2 and res["mean"] == 1.0, res["rollouts"]        # the 2 demonstrations per task
+    r = _cli(["train", *TINY, "--variant", "state", "--steps", "20", "--curve-every", "10", "--curve-episodes", "1",
+              "--out", "runs/state"], _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    run = _ssi_tiny_run / "runs" / "state"
+    assert not (run / "depth.pt").exists()                                     # no perception
+    curve = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines() if '"curve"' in x]
+    assert [c["step"] for c in curve] == [10, 20] and (run / "success.png").exists()
+    assert cv2.imread(str(run / "success.png")).shape == (220, 360, 3)
+    r = _cli(["eval", "--run", "runs/state", "--episodes", "1"], _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((run / "eval-0.json").read_text())
+    assert res["variant"] == "state" and sum(sum(k.values()) for k in res["outcomes"].values()) == 2
 
 
 def test_ssi_hybrid_sampling_queries_more_moving_points(_ssi_tiny_run):
