@@ -1255,59 +1255,61 @@ class Outcome:
         return "lifted another object" if self.lifted else "lifted nothing"
 
 
+def run_episode(env, seed: int, act, video: str | None = None) -> tuple[bool, int, Outcome]:
+    """reset(seed), then act(obs) -> (action (7,), the frame to film or None) until the episode ends, each action
+    watched by an Outcome; the frames go to the MP4 `video`. Returns (success, control steps, what it did)."""
+    obs, info = env.reset(seed=seed)
+    outcome, frames, steps = Outcome(env), [], 0
+    while True:
+        action, frame = act(obs)
+        if video:
+            frames.append(frame)
+        outcome.observe(env, action)
+        obs, _, terminated, truncated, info = env.step(action)
+        steps += 1
+        if terminated or truncated:
+            break
+    if video:
+        write_video(frames, video)
+    return bool(info["success"]), steps, outcome
+
+
 def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig, seed: int, device,
             video: str | None = None, sampler: str | None = None, action_steps: int | None = None
             ) -> tuple[bool, int, Outcome]:
-    """One episode; returns (success, control steps, what it did). sampler: e.g. "ddim16" (default the run's);
-    action_steps: actions executed per predicted chunk (default the planner config's)."""
-    obs, info = env.reset(seed=seed)
-    outcome = Outcome(env)
+    """One episode of the planner; returns (success, control steps, what it did). sampler: e.g. "ddim16" (default
+    the run's); action_steps: actions executed per predicted chunk (default the planner config's)."""
     g = torch.Generator().manual_seed(seed)
     method, n_steps = parse_sampler(sampler or tc.sampler)
     policy = planner.Policy(model, num_steps=n_steps, method=method,
                             generator=torch.Generator(device=device).manual_seed(seed), n_action_steps=action_steps)
     phrases = task_phrases(tc.suite, task)
-    pcfg, frames, steps = model.cfg, [], 0
-    while True:
+    pcfg = model.cfg
+
+    def act(obs):
         if pcfg.state_dim:   # privileged: the state ceiling's input, read from the simulator
             obs = {**obs, "state": env.state()}
+        frame = None
         if video:
             step, ssi = perceive(composer, obs, phrases, pcfg, g, device, tc.text_backend)
-            frames.append(torch.cat([draw_ssi(obs["rgb"][v], {k: x[v] for k, x in ssi.items()}) if ssi
-                                     else obs["rgb"][v] for v in range(obs["rgb"].shape[0])], 1))
+            frame = torch.cat([draw_ssi(obs["rgb"][v], {k: x[v] for k, x in ssi.items()}) if ssi else obs["rgb"][v]
+                               for v in range(obs["rgb"].shape[0])], 1)
             action = policy.act(step)
         else:
             action = policy.act(lambda o=obs: perceive(composer, o, phrases, pcfg, g, device, tc.text_backend)[0])
         action = action.cpu()
         if tc.actions == "target":
             action = delta_action(action, obs["proprio"], env.cfg.pos_scale)
-        outcome.observe(env, action)
-        obs, _, terminated, truncated, info = env.step(action)
-        steps += 1
-        if terminated or truncated:
-            break
-    if video:
-        write_video(frames, video)
-    return bool(info["success"]), steps, outcome
+        return action, frame
+    return run_episode(env, seed, act, video)
 
 
 def replay(env, seed: int, actions: torch.Tensor, video: str | None = None) -> tuple[bool, int, Outcome]:
     """The replay rung: a demonstration's recorded actions (T, 7) open loop from reset(seed), its own initial state,
     then holding still (the last gripper command) until the step limit. Returns what rollout() returns."""
-    obs, info = env.reset(seed=seed)
-    outcome, frames, steps = Outcome(env), [], 0
-    while True:
-        if video:
-            frames.append(torch.cat(list(obs["rgb"]), 1))
-        action = actions[steps] if steps < len(actions) else actions[-1] * torch.tensor([0.0] * 6 + [1.0])
-        outcome.observe(env, action)
-        obs, _, terminated, truncated, info = env.step(action)
-        steps += 1
-        if terminated or truncated:
-            break
-    if video:
-        write_video(frames, video)
-    return bool(info["success"]), steps, outcome
+    queue, hold = iter(actions), actions[-1] * torch.tensor([0.0] * 6 + [1.0])
+    return run_episode(env, seed, lambda obs: (next(queue, hold), torch.cat(list(obs["rgb"]), 1) if video else None),
+                       video)
 
 
 CURVE_SEED = 999   # the learning curve's initial states: an evaluation seed apart from those eval reports (0, 1, 2)
