@@ -16,7 +16,8 @@ Out-of-range entries are CLIPPED to [-1, 1]; NaN/inf entries are REFUSED with Va
 (NaN state or a MuJoCo warning) ends the episode as a failure (terminated, info["unstable"] = True) with a warning.
 
 Observation: {"rgb": (V, H, W, 3) uint8 (views agentview, eye_in_hand; (0, H, W, 3) when render=False),
-"proprio": (PROPRIO_DIM,) float32, "instruction": str}. The proprio layout is the same for every robot so one policy
+"proprio": (PROPRIO_DIM,) float32, "instruction": str}, an `Observation` dict that renders its frames when "rgb" is
+first read (of the state it was made in), so steps whose frames nobody reads render nothing. The proprio layout is the same for every robot so one policy
 can be trained across embodiments: tool position in the world frame (3), tool orientation as the first two columns of
 its rotation matrix (6), gripper opening in metres (1), arm joint positions zero-padded to 7 (7) -> PROPRIO_DIM = 17.
 Privileged state (env.state(), robomimic's "low-dim" objects; the planner's `state` ceiling reads it, no policy
@@ -605,6 +606,50 @@ _HOME_CACHE: dict = {}
 
 
 # ---------------------------------------------------------------------------------------------- environment
+class Observation(dict):
+    """What reset and step return: a dict whose "rgb" frames are rendered when first read, of the state the
+    observation was made in, whenever that is. Rendering both views is ~40% of a control step, and a policy reads
+    frames at its plan steps only (2 of every 12 with To = 2 and 12 actions per chunk), so the other steps pay for
+    none. Reading, iterating or copying (`{**obs}`) renders them; the frames are then kept."""
+
+    def __init__(self, env: "Env", qpos: torch.Tensor | None):
+        super().__init__()
+        self._env, self._qpos = env, qpos
+
+    def _lazy(self) -> bool:
+        return self._qpos is not None and not dict.__contains__(self, "rgb")
+
+    def __missing__(self, key):
+        if key != "rgb" or self._qpos is None:
+            raise KeyError(key)
+        self["rgb"] = rgb = self._env._render(self._qpos)
+        return rgb
+
+    def __contains__(self, key) -> bool:
+        return dict.__contains__(self, key) or (key == "rgb" and self._lazy())
+
+    def __iter__(self):
+        return iter(self.keys())
+
+    def __len__(self) -> int:
+        return dict.__len__(self) + self._lazy()
+
+    def keys(self):
+        return list(dict.keys(self)) + (["rgb"] if self._lazy() else [])
+
+    def get(self, key, default=None):
+        return self[key] if key in self else default
+
+    def items(self):
+        return [(k, self[k]) for k in self.keys()]
+
+    def values(self):
+        return [self[k] for k in self.keys()]
+
+    def copy(self) -> dict:
+        return dict(self.items())
+
+
 class Env:
     """One task on one robot. Build with make_env(); the gym-style API is reset / step / expert_action / close."""
 
@@ -638,6 +683,7 @@ class Env:
         if self._home is None:
             self._home = _HOME_CACHE[robot] = self._solve_home()
         self._rng = random.Random(seed)
+        self._view = None   # the MjData that lazy frames are rendered from (Observation)
         self._nominal = None
         self._t, self._expert = 0, None
 
@@ -817,13 +863,29 @@ class Env:
             self.renderer = None
 
     # ---------------------------------------------------------------- observations
-    def _obs(self) -> dict:
-        n = len(self.cameras)
-        rgb = torch.empty((n, self.image_size, self.image_size, 3), dtype=torch.uint8)
+    def _obs(self) -> "Observation":
+        obs = Observation(self, torch.tensor(self.data.qpos.tolist(), dtype=torch.float64) if self.cameras else None)
+        obs.update(proprio=self.proprio(), instruction=self.task.instruction)
+        if not self.cameras:
+            obs["rgb"] = torch.empty((0, self.image_size, self.image_size, 3), dtype=torch.uint8)
+        return obs
+
+    def _render(self, qpos: torch.Tensor) -> torch.Tensor:
+        """(V, H, W, 3) uint8 frames of the state with joint positions qpos (rendering reads positions only)."""
+        if self.renderer is None:
+            raise ValueError("the frames of an observation cannot be rendered after its env was closed")
+        if self._view is None:
+            self._view = mujoco.MjData(self.model)
+        m, v = self.model, self._view
+        v.qpos[:] = qpos.tolist()
+        mujoco.mj_kinematics(m, v)
+        mujoco.mj_comPos(m, v)
+        mujoco.mj_camlight(m, v)
+        rgb = torch.empty((len(self.cameras), self.image_size, self.image_size, 3), dtype=torch.uint8)
         for i, cam in enumerate(self.cameras):
-            self.renderer.update_scene(self.data, camera=cam)
+            self.renderer.update_scene(v, camera=cam)
             self.renderer.render(out=rgb[i].numpy())
-        return {"rgb": rgb, "proprio": self.proprio(), "instruction": self.task.instruction}
+        return rgb
 
     def proprio(self) -> torch.Tensor:
         """(PROPRIO_DIM,) = tool xyz (3), rotation columns 0-1 (6), gripper opening m (1), joints padded to 7."""
@@ -1138,7 +1200,8 @@ def bench(steps: int = 300, image_size: int = 128, robot: str = "panda") -> dict
     env.reset(seed=0)
     t0 = time.perf_counter()
     for _ in range(steps):
-        _, _, term, trunc, _ = env.step(env.expert_action())
+        obs, _, term, trunc, _ = env.step(env.expert_action())
+        obs["rgb"]   # both views every step, as a recording does
         if term or trunc:
             env.reset()
     sim_rate = steps / (time.perf_counter() - t0)

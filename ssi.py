@@ -1072,6 +1072,8 @@ def cmd_train(a) -> int:
                 setattr(tc, field, getattr(a, field))
         if a.perception_steps:
             tc.depth_steps = tc.layout_steps = tc.motion_steps = a.perception_steps
+        if a.shift is not None:
+            tc.shift = a.shift / 128
         cfgs = module_configs(tc)
         # stored in config.json with the rest of the planner's config, so eval and --resume rebuild them
         shape = {k: v for k, v in (("down_dims", a.unet), ("grid", a.grid)) if v}
@@ -1868,6 +1870,16 @@ def _sampler(s: str) -> str:
     return s
 
 
+def _shift_px(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        v = -1.0
+    if not 0 <= v <= 32:
+        raise argparse.ArgumentTypeError(f"{s!r} is not a shift in pixels from 0 to 32")
+    return v
+
+
 def _nonneg(s: str) -> int:
     try:
         v = int(s)
@@ -1918,6 +1930,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"labelled videos per task for depth/layout/motion (default {TrainConfig.perception_demos})")
     q.add_argument("--perception-steps", type=_positive, default=None,
                    help="training steps of each perception module (default: the config's)")
+    q.add_argument("--shift", type=_shift_px, default=None, metavar="PX",
+                   help="the planner's random image shift in pixels at 128² (default 4; 0 = none), the same on RGB, "
+                        "D, B and T")
     q.add_argument("--curve-every", type=_positive, default=None,
                    help="every N planner steps, evaluate the EMA weights on a few fixed held-out initial states "
                         "and plot success.png in the run folder (default: off)")

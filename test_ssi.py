@@ -208,6 +208,13 @@ def test_sim_observation_and_recording():
     assert frames.shape == (T, 2, 64, 64, 3)
     obs, _ = env.reset(seed=5)
     assert torch.equal(frames[0], obs["rgb"])           # lossless and deterministic per seed
+    # frames are rendered when read, of the state they were observed in: the recorded actions replayed with no
+    # frame read until the end give the recording's frames (which read each at its step)
+    kept = [env.reset(seed=5)[0]]
+    for a in ep["actions"][:-1]:
+        kept.append(env.step(a)[0])
+    assert "rgb" in kept[3] and sorted({**kept[3]}) == ["instruction", "proprio", "rgb"]
+    assert all(torch.equal(f, o["rgb"]) for f, o in zip(frames, kept))
     groups = env.label_groups()
     assert groups[-1][0] == "gripper" and all(ids for _, ids in groups)
     assert [g for g, _ in groups][:-1] == [o.phrase for o in env.task.scene]
@@ -1619,6 +1626,7 @@ def test_ssi_recollected_demonstrations_get_a_new_perception_folder(tmp_path):
     (["train", "--unet", "64-x"], "'64-x'"),
     (["train", "--unet", "60-120"], "(60, 120)"),
     (["train", "--grid", "3"], "grid 3"),
+    (["train", "--shift", "-3"], "'-3'"),
 ])
 def test_ssi_cli_bad_input_is_one_line_exit_2(args, needle, tmp_path):
     r = _cli(args, tmp_path, timeout=120)
@@ -1781,11 +1789,12 @@ def test_ssi_resumed_planner_matches_an_uninterrupted_one_bit_for_bit(_ssi_tiny_
 
 
 def test_ssi_train_unet_and_grid_flags_are_stored_with_the_run_and_rebuilt(_ssi_tiny_run):
-    r = _cli(["train", *TINY, "--variant", "dp", "--steps", "5", "--unet", "16-32", "--grid", "8",
+    r = _cli(["train", *TINY, "--variant", "dp", "--steps", "5", "--unet", "16-32", "--grid", "8", "--shift", "0",
               "--out", "runs/tiny-u"], _ssi_tiny_run)
     assert r.returncode == 0, r.stderr[-3000:]
     run = str(_ssi_tiny_run / "runs" / "tiny-u")
-    _, cfgs = ssi.load_config(run)
+    tc, cfgs = ssi.load_config(run)
+    assert tc.shift == 0 != ssi.TrainConfig().shift
     assert cfgs["planner"].down_dims == (16, 32) and cfgs["planner"].grid == 8 != ssi.preset_planner("cpu").grid
     model = planner.DAP(cfgs["planner"])
     model.load_state_dict(ssi.load_file(os.path.join(run, "planner.pt")))   # as eval loads it
