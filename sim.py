@@ -17,9 +17,10 @@ Out-of-range entries are CLIPPED to [-1, 1]; NaN/inf entries are REFUSED with Va
 
 Observation: {"rgb": (V, H, W, 3) uint8 (views agentview, eye_in_hand; (0, H, W, 3) when render=False),
 "proprio": (PROPRIO_DIM,) float32, "instruction": str}, an `Observation` dict that renders its frames when "rgb" is
-first read (of the state it was made in), so steps whose frames nobody reads render nothing. The proprio layout is the same for every robot so one policy
-can be trained across embodiments: tool position in the world frame (3), tool orientation as the first two columns of
-its rotation matrix (6), gripper opening in metres (1), arm joint positions zero-padded to 7 (7) -> PROPRIO_DIM = 17.
+first read (of the state it was made in), so steps whose frames nobody reads render nothing. The proprio layout is
+the same for every robot so one policy can be trained across embodiments: tool position in the world frame (3), tool
+orientation as the first two columns of its rotation matrix (6), gripper opening in metres (1), arm joint positions
+zero-padded to 7 (7) -> PROPRIO_DIM = 17.
 Privileged state (env.state(), robomimic's "low-dim" objects; the planner's `state` ceiling reads it, no policy
 otherwise): per movable scene object in Task.scene order its position (3) and rotation columns 0-1 (6), zero-padded
 to STATE_OBJECTS objects, then the drawer opening (1) -> STATE_DIM = 55, the same for every suite.
@@ -1158,7 +1159,8 @@ def record_episode(env: Env, seed: int, labels: bool = False) -> dict:
             break
     ep = {"suite": env.suite, "task": env.task.name, "instruction": env.task.instruction, "robot": env.robot,
           "seed": seed, "success": bool(info["success"]), "cameras": list(env.cameras), "image_size": env.image_size,
-          "rgb": rgb, "proprio": torch.stack(proprio), "state": torch.stack(state), "actions": torch.stack(actions), "objects": list(env.task.objects)}
+          "rgb": rgb, "proprio": torch.stack(proprio), "state": torch.stack(state), "actions": torch.stack(actions),
+          "objects": list(env.task.objects)}
     if labels:
         ep["labels"] = stack_labels([{**f, **p} for f, p in lab], env.model, env.cameras, groups)
     return ep

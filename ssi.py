@@ -328,9 +328,9 @@ class TrainConfig:
                                     # noise, not the step count), DDPM-100 (its simulation setting) ssi 76.2% at
                                     # 2.7× the time
     checkpoint_every: int = 500
-    curve_every: int = 0            # every N planner steps, the success of the EMA weights on curve_episodes fixed
-    curve_episodes: int = 4         # held-out initial states per task (CURVE_SEED), as Diffusion Policy evaluates its
-                                    # checkpoints: success.png shows whether a planner is still learning; 0 = off
+    curve_every: int = 0            # every N planner steps (0 = never) the EMA weights roll out on curve_episodes
+    curve_episodes: int = 4         # fixed held-out initial states per task (CURVE_SEED), as Diffusion Policy
+                                    # evaluates its checkpoints: success.png shows whether a planner still learns
     text_backend: str = "hash"
 
     def __post_init__(self):
@@ -1321,7 +1321,8 @@ def curve_success(model, tc: TrainConfig, composer: PerceptionComposer | None, d
     """Success of the planner on tc.curve_episodes fixed held-out initial states per task: one learning-curve point."""
     wins = n = 0
     for k in task_indices(tc.suite, tc.tasks):
-        env = sim.make_env(tc.suite, k, robot=tc.robot, seed=eval_seed(k, 0, CURVE_SEED), render=reads_images(model.cfg))
+        env = sim.make_env(tc.suite, k, robot=tc.robot, seed=eval_seed(k, 0, CURVE_SEED),
+                           render=reads_images(model.cfg))
         for i in range(tc.curve_episodes):
             wins += rollout(env, k, composer, model, tc, eval_seed(k, i, CURVE_SEED), device)[0]
             n += 1
