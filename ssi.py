@@ -1386,7 +1386,7 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     mean = sum(per_task.values()) / len(per_task)
     return {"suite": tc.suite, "robot": tc.robot, "variant": tc.variant, "seed": tc.seed, "eval_seed": seed,
             "demos": tc.demos, "steps": tc.steps, "preset": tc.preset, "sampler": sampler, "episodes": episodes,
-            "n_tasks": len(tasks), "actions": tc.actions,
+            "n_tasks": len(tasks), "actions": tc.actions, "shift": tc.shift,
             "unet": unet_name(pcfg.down_dims), "grid": pcfg.grid,
             "action_steps": action_steps, "perception": perception_name(tc),
             "tasks": per_task, "outcomes": outcomes, "grasp_xy_cm_median": grasp_cm, "rollouts": wins_by_rollout,
@@ -1450,7 +1450,7 @@ def cmd_eval(a) -> int:
 # nor a few tasks' mean with a suite's.
 
 RESULT_SETTING = ("tasks", "demos", "steps", "preset", "robot", "sampler", "unet", "grid", "action_steps", "perception",
-                  "actions")
+                  "actions", "shift")
 PRESET_FIELDS = ("unet", "grid", "action_steps")   # what a result lacking them had: its preset's
 BEFORE_FIELDS = {"sampler": "ddim16", "action_steps": 8}   # what results lacking them ran, unlike today's defaults
 
@@ -1497,8 +1497,9 @@ def setting_tags(result: dict) -> dict[str, str]:
     """What sets a result apart from the defaults, by field, e.g. {'steps': '10000 steps', 'unet': '32-64-128 unet',
     'grid': '8×8 grid', 'action_steps': '4 actions per chunk'}."""
     st, default = result_setting(result), default_setting(result)
-    name = {"grid": "{v}×{v} grid", "action_steps": "{v} actions per chunk"}
-    return {k: name.get(k, "{v} " + k).format(v=v) for k, v in st.items() if v != default[k]}
+    name = {"grid": lambda v: f"{v}×{v} grid", "action_steps": lambda v: f"{v} actions per chunk",
+            "shift": lambda v: f"{128 * v:g} px image shift"}
+    return {k: name.get(k, lambda v: f"{v} {k}")(v) for k, v in st.items() if v != default[k]}
 
 
 def eval_tags(result: dict) -> str:
@@ -1519,8 +1520,9 @@ def cell_name(result: dict) -> str:
     budgets = st["perception"] != default["perception"]
     tasks = "" if st["tasks"] == default["tasks"] else f"-t{st['tasks']}"
     actions = "" if st["actions"] == default["actions"] else f"-{st['actions']}"
+    shift = "" if st["shift"] == default["shift"] else f"-sh{128 * st['shift']:g}"
     return (f"{result['suite']}-{result['variant']}-{result['seed']}{tasks}-d{st['demos']}-s{st['steps']}-"
-            f"{st['preset']}-{st['robot']}{unet}{grid}{'-p' + st['perception'] if budgets else ''}{actions}"
+            f"{st['preset']}-{st['robot']}{unet}{grid}{'-p' + st['perception'] if budgets else ''}{actions}{shift}"
             + eval_tags(result))
 
 

@@ -1948,6 +1948,16 @@ def test_ssi_results_table_by_task_pools_each_task_like_its_cell(tmp_path):
     assert ssi.results_table(str(tmp_path), by_task="object").startswith("no object results in ")
 
 
+def test_ssi_image_shift_is_a_setting_of_its_own():
+    """Two runs that differ only in --shift write two result files, and a result without the field (written before
+    it was a setting) reads as the default shift."""
+    r = {"suite": "spatial", "variant": "dp", "seed": 0, "demos": 10, "steps": 3000, "preset": "cpu", "robot": "panda",
+         "sampler": "ddpm16", "action_steps": 12, "actions": "delta", "commit": "abc", "tasks": {}}
+    plain = ssi.result_path({**r, "shift": ssi.TrainConfig().shift})
+    assert ssi.result_path(r) == plain != ssi.result_path({**r, "shift": 0.0})
+    assert ssi.setting_tags({**r, "shift": 0.0}) == {"shift": "0 px image shift"} and ssi.setting_tags(r) == {}
+
+
 def test_ssi_results_table_marks_missing_cells(tmp_path):
     # results as eval writes them today: with their sampler and actions per chunk
     today = {"sampler": ssi.TrainConfig().sampler, "action_steps": ssi.preset_fields("cpu")["action_steps"],
