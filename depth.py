@@ -96,9 +96,8 @@ class DepthNet(nn.Module):
         self.neck = _conv(w3 + w4, cfg.feat_dim)
         self.dec2 = _conv(cfg.feat_dim + w2, cfg.dec_dims[0])
         self.dec1 = _conv(cfg.dec_dims[0] + w1, cfg.dec_dims[1])
-        self.head = nn.Conv2d(cfg.dec_dims[1], 1, 1)  # 1x1: a 3x3 with one output channel runs 10x slower here
-        # NHWC weights: oneDNN then runs the convs without reordering each layer; one 128² frame, 2 threads, here:
-        # 4.6 → 3.3 ms (the weights and the outputs are the same)
+        self.head = nn.Conv2d(cfg.dec_dims[1], 1, 1)  # 1x1: a 3x3 with one output channel is ~10x slower on CPU
+        # NHWC weights: oneDNN then runs the convs without reordering each layer (~30% faster, the same outputs)
         self.to(memory_format=torch.channels_last)
 
     def forward(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -172,8 +171,8 @@ def ssi_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor,
     normalised per image (median, mean absolute deviation over valid pixels), then the mean L1 over valid pixels plus
     the multi-scale gradient matching of the residual. Invariant to pred -> a*pred + b for any a > 0, b, and to the
     target's scale. Why not the least-squares fit (which depth_metrics uses): it fits an inverted map
-    (larger = nearer) as well as the right one, and a network trained on two views settled on opposite signs per
-    view; constraining its scale to >= 0 left inverted or flat views with no gradient. Normalising keeps the sign;
+    (larger = nearer) as well as the right one, so a network trained on two views can settle on opposite signs per
+    view, and constraining its scale to >= 0 leaves inverted or flat views with no gradient. Normalising keeps the sign;
     train_step adds a non-invariant anchor term for the remaining trap at an exactly inverted map."""
     p, t, v = _flat3(pred, "pred"), _flat3(target, "target"), _flat3(valid, "valid").bool()
     if p.shape != t.shape or p.shape != v.shape:
@@ -263,9 +262,8 @@ def train_step(model: DepthNet, opt: torch.optim.Optimizer, frames: torch.Tensor
     rel = model(x)[1][:, 0]
     loss = ssi_loss(rel, d, v, model.cfg.grad_weight, model.cfg.grad_scales)
     # Any scale-invariant loss is stationary at an inverted map (the way to the target runs along the prediction
-    # itself, which the normalisation removes): from some initialisations the agentview map stayed inverted for 600
-    # steps (AbsRel 0.47, weight 0.1 did not help). Pulling the raw output to the normalised target has the same
-    # optimum and turned it round within 100 steps.
+    # itself, which the normalisation removes), so from some initialisations a view stays inverted. Pulling the raw
+    # output to the normalised target has the same optimum and turns such a map round within ~100 steps.
     m = v.float()
     anchor = ((rel - _normalise(d, v)).abs() * m).sum() / m.sum().clamp_min(1)
     loss = loss + model.cfg.anchor_weight * anchor

@@ -16,8 +16,7 @@ Cost: ≈46 MMAC a 128² frame for the trunk, ≈2.5 MMAC for each phrase's head
 Training (`train_step`): CenterNet's penalty-reduced focal loss on the heatmap, L1 on log size and offset at the
 centres. Give it P phrases a frame — every phrase of the scene plus a few absent ones as negatives: the trunk then
 runs once a frame (≈5× cheaper per row than one phrase a row) and a softmax over the frame's phrases at each
-object's centre (`contrast_weight`) teaches "orange can" from "orange basket" far faster than the focal loss alone
-(on the simulator, 400 steps: object-suite recall 0.22 → 0.43 at precision 0.54 → 0.72, with lr 4e-3 vs 2e-3).
+object's centre (`contrast_weight`) teaches "orange can" from "orange basket" far faster than the focal loss alone.
 
 Public API
     LayoutConfig                              sizes; presets LayoutConfig.cpu() (default) and LayoutConfig.paper()
@@ -36,9 +35,9 @@ Public API
     GroundingDinoBackend(model, tokenizer).detect(frames, phrases [B str], max_boxes) -> same (boxes, scores)
     bench(cfg=None, image_size=128, phrases=1, threads=2, batch=1) -> dict of ms per frame
 
-Pixel convention (DESIGN.md): pixel (i, j) covers [j, j+1) × [i, i+1). A pixel belongs to a box when its centre
-(j + 0.5, i + 0.5) lies in the half-open box [x0, x1) × [y0, y1); a box with integer corners then covers exactly
-(x1 − x0) × (y1 − y0) pixels and two abutting boxes never share a pixel.
+Pixel convention (as in sim.py and motion.py): pixel (i, j) covers [j, j+1) × [i, i+1). A pixel belongs to a box
+when its centre (j + 0.5, i + 0.5) lies in the half-open box [x0, x1) × [y0, y1); a box with integer corners then
+covers exactly (x1 − x0) × (y1 − y0) pixels and two abutting boxes never share a pixel.
 
 Example
     >>> import torch, layout
@@ -131,8 +130,7 @@ class Localiser(nn.Module):
         nn.init.zeros_(self.film.weight)
         nn.init.zeros_(self.film.bias)
         nn.init.constant_(self.out.bias[0], -math.log((1 - 0.1) / 0.1))  # CenterNet prior: few cells are centres
-        # NHWC weights: oneDNN then runs the convs without reordering each layer; detect on one 128² frame with
-        # one phrase, 2 threads, here: 6.0 → 4.6 ms (the same boxes)
+        # NHWC weights: oneDNN then runs the convs without reordering each layer (detect ~25% faster, the same boxes)
         self.to(memory_format=torch.channels_last)
 
     def features(self, frames: torch.Tensor) -> torch.Tensor:

@@ -92,10 +92,10 @@ class MotionConfig:
         """Trains in minutes on 2 CPU cores: 64^2 input, 8-px patches (still 64 tokens), width 96, depth 3.
 
         One token per point (time_patch = horizon): the future is masked, so ATM's 4 tokens of a point carry the
-        same input, and they made prediction 2.5x slower here (2 x 64 points: 85 vs 34 ms, 1 busy thread).
+        same input and only make prediction ~2.5x slower.
         No patch masking (so no reconstruction loss): in a few hundred steps it only slows the track loss down
-        (toy scenes, 80 steps: ADE 0.95 px unmasked, 1.37 with masking and recon x0.1, 3.7 = no better than
-        still with ATM's masking and weights); the paper preset keeps ATM's MAE objective."""
+        (with ATM's masking and weights, no better than points standing still); the paper preset keeps ATM's MAE
+        objective."""
         return cls(image_size=64, patch_size=8, width=96, depth=3, heads=4, dropout=0.0, time_patch=16, lr=1e-3,
                    mask_ratio=0.0)
 

@@ -21,7 +21,8 @@ Public API
     ConditionalUnet1D(action_dim, cond_dim, down_dims, kernel_size, step_embed_dim): forward(x, t, cond) -> eps;
         films(t, cond) + denoise(x, films) split it for samplers (FiLM depends on t and the condition only)
     EMA(model), make_optimizer(model, total_steps) -> (AdamW, LambdaLR), train_step(model, ema, opt, sched, obs, actions)
-    Policy(model, num_steps=16, method="ddpm"): reset(), act(obs_step) -> (7,) action
+    Policy(model, num_steps=16, method="ddpm", generator=None): reset(), act(obs_step) -> (7,) action, or
+        (B, 7) for B envs stepped in lockstep (keep(rows) drops those that ended)
     bench(cfg, batch=64, repeats=5) -> dict(params, train_samples_per_s, chunk_ms_ddim16, chunk_ms_ddpm100, threads)
     traced(module, method, *inputs) -> module.<method> as a TorchScript trace, made once per input signature
 
@@ -104,32 +105,25 @@ class PlannerConfig:
 
     @classmethod
     def cpu(cls, **overrides) -> "PlannerConfig":
-        """Sized so a 10-task planner trains in ~20 min on 2 cores (measured figures in the comments)."""
+        """Sized so a 10-task planner trains in ~20 min on 2 CPU cores. The fusion transformer is FLOP-bound on a
+        CPU, so tokens × layers decide most of a training step's cost; each field's comment gives its reason."""
         return cls._make(dict(
-            # Why each cut (CPU time of one training step at batch 64, 1 thread, fwd + bwd, this 2-core EPYC, measured
-            # while five other jobs shared it). The fusion transformer is FLOP-bound at ~25 GFLOPS/core, so tokens ×
-            # layers decide most of the cost; a first cut (64² RGB, 16-32-64-128 stem, 3 layers, 16 points, U-Net
-            # 64/128/256) cost 1,640 ms: RGB CNN 285, depth 142, layout 21, transformer 761, U-Net 392.
             image_size=64,                   # 4× fewer pixels than 128²; 64² still shows the objects and the gripper
-            rgb_base=8,                      # stem 8-16-32-64: RGB CNN 285 → 121 ms (the first convs dominate)
+            rgb_base=8,                      # stem 8-16-32-64: the first convs dominate the RGB CNN's cost
             feat_dim=64,                     # 64-d cell features per modality: halves the last convs and the token MLP
-            depth_size=16, layout_size=16,   # coarse depth / a blurry box map need little resolution: depth 142 → 64
-                                             # ms, layout 21 → 15 ms (at 128² the layout CNN cost as much as RGB)
+            depth_size=16, layout_size=16,   # coarse depth and a blurry box map need little resolution (at 128² the
+                                             # layout CNN costs as much as the RGB one)
             grid=4,                          # 16 spatial tokens per view instead of 64
             n_points=8,                      # 16 track tokens: 1 + 32 + 16 = 49 tokens per step (paper: 257)
-            layers=2, heads=4, mlp_ratio=2,  # transformer 761 → 394 ms (3 → 2 layers, 65 → 49 tokens)
-            width=64,                        # whole ssi step 89 → 137 samples/s (1 thread): steps, not width, are
-                                             # what a 10-demo planner lacks on this CPU
-            down_dims=(32, 64, 128),         # three levels (16 → 8 → 4 steps), as Diffusion Policy. Two (32, 64)
-                                             # sampled a DDIM-16 chunk in 29 ms instead of 48 (at batch 1 a conv
-                                             # at 4 steps costs as much as one at 16) but cut spatial dp from
-                                             # 38.5% to 12.0% at 10,000 steps: success first
+            layers=2, heads=4, mlp_ratio=2,  # the transformer is the largest cost: 2 layers of 49 tokens halve it
+            width=64,                        # faster steps: a 10-demo planner lacks training steps more than width
+            down_dims=(32, 64, 128),         # three levels (16 → 8 → 4 steps), as Diffusion Policy: two levels
+                                             # sample faster but succeed far less often
             step_embed_dim=64,
             warmup=100,                      # short runs (a few thousand steps) cannot spend 500 on warm-up
-            n_action_steps=12,               # 8 (Diffusion Policy's) → 12 of each 16-action chunk: with DDPM-16
-                                             # plans, ssi 73.3 → 84.2% and motion+depth 70.4 → 76.7% of 240
-                                             # rollouts (ssi.py's 4-task cells); each plan is a new random draw,
-                                             # and fewer plans switch between draws less often
+            n_action_steps=12,               # 12 of 16 actions per chunk (Diffusion Policy: 8): each DDPM plan is a
+                                             # new random draw, and fewer replans switch between draws less often
+                                             # (higher success in ssi.py's simulator)
         ), overrides)
 
     @classmethod
@@ -214,8 +208,9 @@ class NoiseScheduler:
 
     @torch.no_grad()
     def sample(self, eps_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x_T: torch.Tensor,
-               num_steps: int, method: str = "ddpm", generator: torch.Generator | None = None) -> torch.Tensor:
-        """Run the reverse process from x_T; eps_fn(x_t, t (B,) long) -> predicted noise. Returns x_0."""
+               num_steps: int, method: str = "ddpm", generator: torch.Generator | list | None = None) -> torch.Tensor:
+        """Run the reverse process from x_T; eps_fn(x_t, t (B,) long) -> predicted noise. Returns x_0. generator:
+        one, or one per batch row (randn)."""
         if method not in ("ddpm", "ddim"):
             raise ValueError(f"method {method!r} must be one of 'ddpm', 'ddim'")
         k = self.num_train_steps // num_steps
@@ -238,8 +233,18 @@ class NoiseScheduler:
             else:                  # posterior mean of q(x_{t-k} | x_t, x0), fixed_small variance
                 x = mean_x0 * x0 + mean_xt * x
                 if t > 0:
-                    x = x + std * torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+                    x = x + std * randn(x.shape, generator, x.device)
         return x
+
+
+def randn(shape: tuple, generator: torch.Generator | list | None = None, device=None) -> torch.Tensor:
+    """Standard normal noise of `shape`; with a list of generators, one per batch row, row i is drawn from
+    generator i alone, so a rollout's noise does not depend on which others share its batch."""
+    if isinstance(generator, (list, tuple)):
+        if len(generator) != shape[0]:
+            raise ValueError(f"{len(generator)} generators for a batch of {shape[0]}")
+        return torch.cat([torch.randn((1, *shape[1:]), generator=g, device=device) for g in generator])
+    return torch.randn(shape, generator=generator, device=device)
 
 
 # ------------------------------------------------------------------------------------------------------- the U-Net
@@ -296,7 +301,7 @@ class ConditionalUnet1D(nn.Module):
                                           nn.Identity() if last else nn.ConvTranspose1d(a, a, 4, 2, 1)]))
         self.final = nn.Sequential(_conv_block(down_dims[0], down_dims[0], k), nn.Conv1d(down_dims[0], action_dim, 1))
         # the residual blocks in registration order — denoise's — listed once, not registered twice (a plain list):
-        # walking modules() per chunk cost 0.5 ms of a 30 ms DDIM-16 plan
+        # walking modules() on every chunk would cost Python time at batch 1
         self.res_blocks = [m for m in self.modules() if isinstance(m, _CondResBlock)]
 
     def films(self, t: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -391,9 +396,9 @@ class DAP(nn.Module):
             self.track_view = nn.Parameter(torch.randn(V, w) * 0.02)            # the start point carries position
         if cfg.text_dim:
             # A multi-task planner must know its task (the goal suite has one scene for ten goals). The ten spatial
-            # instructions share 13 of 14 words: their mean word vectors have cosine 0.97-0.99, and fed raw the
-            # planner had not told them apart after 3,000 steps. Min-max normalised over the training
-            # instructions (set_normalizer), each dimension spans [-1, 1] and the words that differ are the signal.
+            # instructions share 13 of 14 words: their mean word vectors have cosine 0.97-0.99, too close to tell
+            # apart raw. Min-max normalised over the training instructions (set_normalizer), each dimension spans
+            # [-1, 1] and the words that differ are the signal.
             self.text_mlp = nn.Sequential(nn.Linear(cfg.text_dim, w), nn.GELU(), nn.Linear(w, w))
             self.ln_text = nn.LayerNorm(w)   # unit scale, as ln_f gives the CLS
         self.cls = nn.Parameter(torch.randn(w) * 0.02)
@@ -470,8 +475,9 @@ class DAP(nn.Module):
             out["state"] = (c.state_dim,)
         return out
 
-    def check_obs(self, obs: dict, batched: bool = True) -> None:
-        """ValueError naming expected vs received shape; batched=False checks one env step (no B, To dims)."""
+    def check_obs(self, obs: dict, batched: bool = True, steps: bool = True) -> None:
+        """ValueError naming expected vs received shape; batched=False checks one env step (no B, To dims),
+        steps=False one step of B envs (a B dim, no To)."""
         if not isinstance(obs, dict):
             raise ValueError(f"obs must be a dict with keys {sorted(self.expected_shapes())}, got {type(obs).__name__}")
         B = "B"
@@ -479,7 +485,7 @@ class DAP(nn.Module):
             x = obs.get(key)
             if batched and B == "B" and isinstance(x, torch.Tensor) and x.dim() > 0:
                 B = x.shape[0]   # the first modality fixes the batch size the others must share
-            want = ((B, self.cfg.n_obs_steps) if batched else ()) + dims
+            want = (((B, self.cfg.n_obs_steps) if steps else (B,)) if batched else ()) + dims
             ok = (isinstance(x, torch.Tensor) and x.is_floating_point() and x.dim() == len(want)
                   and all(isinstance(w, str) or w == s for w, s in zip(want, x.shape)))
             if not ok:
@@ -516,8 +522,8 @@ class DAP(nn.Module):
             x = blk(x)
         s = self.ln_f(x[:, 0]).reshape(B, To, w)
         if c.text_dim:
-            # also straight into the condition, as proprio: at an episode's first step the CLS output hardly varied
-            # across tasks (std 0.03 over the batch, 3,000 steps) — the U-Net's FiLM must see the task directly
+            # also straight into the condition, as proprio: at an episode's first step the CLS output hardly varies
+            # across tasks, so the U-Net's FiLM must see the task directly
             s = torch.cat([s, instr.reshape(B, To, w)], dim=-1)
         if c.proprio_dim:
             s = torch.cat([s, obs["proprio"].float() * self.proprio_scale + self.proprio_offset], dim=-1)
@@ -547,14 +553,15 @@ class DAP(nn.Module):
 
     @torch.no_grad()
     def predict_action(self, obs: dict, num_steps: int = 16, method: str = "ddpm",
-                       generator: torch.Generator | None = None) -> torch.Tensor:
-        """Sample a chunk (B, H, action_dim) in real units."""
+                       generator: torch.Generator | list | None = None) -> torch.Tensor:
+        """Sample a chunk (B, H, action_dim) in real units. generator: one, or one per batch row, so that each
+        row's chunk is what it would be alone (randn)."""
         self.check_obs(obs)
         s = traced(self, "encode", obs)(obs)
         c = self.cfg
-        x_T = torch.randn((s.shape[0], c.horizon, c.action_dim), generator=generator, device=s.device)
-        # the FiLM inputs of all sampling steps in one batch, then per step only the convolutions run: one chunk
-        # (cpu preset, 2 threads, here) DDIM-16 56 → 50 ms, DDPM-100 336 → 291 ms
+        x_T = randn((s.shape[0], c.horizon, c.action_dim), generator, s.device)
+        # the FiLM inputs of all sampling steps in one batch, then per step only the convolutions run (~10-15%
+        # less time per chunk at batch 1)
         steps = self.scheduler.timesteps(num_steps)
         B = s.shape[0]
         films = self.unet.films(torch.tensor(steps, device=s.device).repeat_interleave(B), s.repeat(len(steps), 1))
@@ -586,8 +593,8 @@ _TRACES = weakref.WeakKeyDictionary()   # module -> {(method, input signature): 
 
 def traced(module: nn.Module, method: str, *inputs):
     """module.<method> traced once per input signature, for inference at batch 1, where Python's per-module
-    overhead dominates: here a denoise call 6.3 → 3.3 ms and the fusion 4.4 → 3.2 ms (ssi.py traces the perception
-    modules with it too). The trace shares the module's parameters and buffers, so later in-place updates
+    overhead dominates (tracing about halves a denoise call; ssi.py traces the perception modules with it
+    too). The trace shares the module's parameters and buffers, so later in-place updates
     (training, EMA, load_state_dict, set_normalizer) reach it. It runs no Python: check the inputs first."""
     key = (method, _signature(inputs))
     traces = _TRACES.setdefault(module, {})
@@ -668,11 +675,15 @@ class Policy:
     """Rollout wrapper (LeRobot's scheme): keeps the last To observations (the first one duplicated at reset) and
     a queue of actions; when the queue is empty it samples a chunk and queues pred[To−1 : To−1+n_action_steps].
     n_action_steps overrides the config's (it shapes no weights): fewer executed actions replan more often.
-    Stochastic DDPM over 16 steps by default: in ssi.py's simulator it succeeded in 73.3% of 240 rollouts where
-    deterministic DDIM-16 (the paper's robot setting) made 53.3%, the same weights, at the same cost."""
+    Stochastic DDPM over 16 steps by default: in ssi.py's simulator it succeeds clearly more often than
+    deterministic DDIM-16 (the paper's robot setting) with the same weights, at the same cost.
 
-    def __init__(self, model: DAP, num_steps: int = 16, method: str = "ddpm", generator: torch.Generator | None = None,
-                 n_action_steps: int | None = None):
+    Observation steps come one env at a time (no batch dim; act returns (7,)) or for B envs stepped in lockstep
+    (a leading B; act returns (B, 7)): then one planner call serves all B, `generator` may be a list of one
+    generator per env (each env's chunk is what it would be alone), and keep(rows) drops the envs that ended."""
+
+    def __init__(self, model: DAP, num_steps: int = 16, method: str = "ddpm",
+                 generator: torch.Generator | list | None = None, n_action_steps: int | None = None):
         self.model, self.num_steps, self.method, self.generator = model.eval(), num_steps, method, generator
         c = model.cfg
         self.n_action_steps = c.n_action_steps if n_action_steps is None else n_action_steps
@@ -683,38 +694,59 @@ class Policy:
 
     def reset(self) -> None:
         self.history = collections.deque(maxlen=self.model.cfg.n_obs_steps)
-        self.queue = collections.deque()
+        self.queue = collections.deque()   # (B, action_dim) per step
+        self.batched = None
 
     def act(self, obs_step) -> torch.Tensor:
-        """obs_step: one env step's modalities without (B, To) dims, e.g. "rgb" (V, 3, H, W) — or a function
+        """obs_step: one env step's modalities, e.g. "rgb" (V, 3, H, W) or batched (B, V, 3, H, W) — or a function
         returning them, called only if a plan reads that step: costly perception then runs for the To frames of
         each plan, not for every control step, and each as its step arrives, so a plan waits for the perception
-        of its newest frame only. Returns (action_dim,)."""
+        of its newest frame only. Returns (action_dim,), or (B, action_dim) for batched steps."""
         if not callable(obs_step):
-            self.model.check_obs(obs_step, batched=False)
+            obs_step = self._checked(obs_step)
         if not self.history:
             self.history.extend([obs_step] * self.model.cfg.n_obs_steps)
         else:
             self.history.append(obs_step)
         if not self.queue:
             steps = [self._resolve(i) for i in range(len(self.history))]
-            obs = {k: torch.stack([h[k] for h in steps])[None] for k in steps[0]}
-            pred = self.model.predict_action(obs, self.num_steps, self.method, self.generator)[0]
+            obs = {k: torch.stack([h[k] for h in steps], 1) for k in steps[0]}
+            pred = self.model.predict_action(obs, self.num_steps, self.method, self.generator)
             To, n = self.model.cfg.n_obs_steps, self.n_action_steps
-            self.queue.extend(pred[To - 1: To - 1 + n])
+            self.queue.extend(pred[:, To - 1: To - 1 + n].unbind(1))
         action = self.queue.popleft()
         if len(self.queue) <= self.model.cfg.n_obs_steps - 2:   # the next plan reads this step
             self._resolve(len(self.history) - 1)
-        return action
+        return action if self.batched else action[0]
+
+    def keep(self, rows: torch.Tensor) -> None:
+        """Keep only the batch rows where `rows` (B,) bool is True: the envs still running."""
+        rows = torch.as_tensor(rows, dtype=torch.bool)
+        idx = rows.nonzero()[:, 0]
+        self.queue = collections.deque(a[idx.to(a.device)] for a in self.queue)
+        self.history = collections.deque(
+            [(lambda f=h: {k: v[idx.to(v.device)] for k, v in f().items()}) if callable(h)
+             else {k: v[idx.to(v.device)] for k, v in h.items()} for h in self.history], maxlen=self.history.maxlen)
+        if isinstance(self.generator, (list, tuple)):
+            self.generator = [g for g, r in zip(self.generator, rows.tolist()) if r]
+
+    def _checked(self, h: dict) -> dict:
+        """One step's modalities, checked, with a leading batch dim (added for one env's step)."""
+        shapes = self.model.expected_shapes()
+        first = h.get(next(iter(shapes))) if isinstance(h, dict) else None
+        batched = isinstance(first, torch.Tensor) and first.dim() == len(next(iter(shapes.values()))) + 1
+        if self.batched is None:
+            self.batched = batched
+        self.model.check_obs(h, batched=batched, steps=False)
+        return {k: h[k] if batched else h[k][None] for k in shapes}
 
     def _resolve(self, i: int) -> dict:
         h = self.history[i]
         if callable(h):
-            h = h()
+            h = self._checked(h())
             self.history = collections.deque([h if x is self.history[i] else x for x in self.history],
                                              maxlen=self.history.maxlen)   # a duplicated first frame resolves once
-        self.model.check_obs(h, batched=False)
-        return {k: h[k] for k in self.model.expected_shapes()}
+        return h
 
 
 # ---------------------------------------------------------------------------------------------------------- bench

@@ -41,9 +41,11 @@ Public API
     env.expert_action() -> (7,) float32;  env.success() -> bool;  env.proprio() -> (17,) float32
     env.object_positions() -> scene object key -> world xyz (3,) float64
     env.model / env.data / env.renderer (None without rendering) / env.cameras;  env.label_groups() -> [(phrase, ids)]
-    record_episode(env, seed, labels=False) -> dict (contracts.md format);  decode_rgb(ep) -> (T, V, H, W, 3) uint8
+    record_episode(env, seed, labels=False) -> episode dict (keys: its docstring);  decode_rgb(ep) -> (T,V,H,W,3) uint8
     expert_stats(suite, robot, seeds, max_steps) -> task -> {success, mean_steps, max_steps};  expert_success(...)
     bench() -> dict(sim_steps_per_s, mj_steps_per_s)
+    gym_env(suite, task, robot="panda", image_size=128, render_mode="rgb_array", max_steps=None) -> gymnasium.Env
+        (optional gymnasium): Dict(rgb, proprio) observations, Box(-1, 1, (7,)) actions, info["is_success"]
     privileged labels (section at the end): encode_png, decode_png, frame_labels, pose_labels, stack_labels,
     decode_depth, decode_seg, episode_tracks
 
@@ -79,8 +81,8 @@ class SimConfig:
     settle_steps: int = 40      # physics steps after placing the objects
     # LIBERO's initial states: each task has one nominal layout (drawn from its name) and every episode jitters each
     # object inside a small region around it (LIBERO's bddl init regions are 2-5 cm boxes, yaw mostly fixed).
-    # Uniform over the table instead (init_jitter None), 10 demonstrations cannot cover the layouts: a diffusion
-    # planner on privileged object positions scored 0/10 on spatial_next_to_bowl (5/10 with ±2.5 cm jitter).
+    # Uniform over the table instead (init_jitter None), 10 demonstrations cannot cover the layouts: even a planner
+    # on privileged object positions then fails.
     init_jitter: float | None = 0.015   # m, uniform ± per object around the nominal position
     init_yaw_jitter: float = 0.15       # rad, ± around the nominal yaw of a cube
 
@@ -328,8 +330,8 @@ BASKET_IN, BASKET_H = 0.075, 0.03
 BOX_HALF = (0.05, 0.05, 0.025)
 CAB_POS, CAB_HALF = (0.62, 0.30), (0.11, 0.10, 0.075)
 DRAWER_STROKE, DRAWER_OPEN, DRAWER_CLOSED = 0.16, 0.12, 0.01
-HANDLE_OFF, HANDLE_Z = 0.075, 0.07
-DRAWER_DY = CAB_HALF[1] - 0.018     # drawer half depth: clear of the carcass back wall, so no standing contact   # bar stand-off from the drawer face, bar height
+HANDLE_OFF, HANDLE_Z = 0.075, 0.07   # bar stand-off from the drawer face, bar height
+DRAWER_DY = CAB_HALF[1] - 0.018     # drawer half depth: clear of the carcass back wall, so no standing contact
 FOOTPRINT = {"cube": 0.03, "can": 0.03, "plate": PLATE_R, "bowl": BOWL_R + 0.01, "basket": BASKET_IN + 0.03,
              "box": 0.07, "cabinet": 0.0}
 
@@ -596,8 +598,8 @@ def _long() -> list:
 
 
 SUITES = {"spatial": _spatial(), "object": _object(), "goal": _goal(), "long": _long()}
-# ~1.5x the scripted expert's longest episode per suite (expert_stats, 50 seeds per task, panda and arx5:
-# longest 92 / 72 / 103 / 137 steps)
+# ~1.5x the scripted expert's longest episode per suite (expert_stats on panda and arx5): room for a policy that is
+# slower than the expert
 STEP_LIMITS = {"spatial": 140, "object": 110, "goal": 160, "long": 210}
 
 HALF = {"cube": CUBE_H, "can": CAN_H, "plate": PLATE_H, "bowl": BOWL_H, "basket": BASKET_H, "box": BOX_HALF[2]}
@@ -1060,7 +1062,7 @@ class Env:
                             tol=0.02)
         yield from self._go(rng, g + j + up, yaw, open_, tol=0.015)
         # a slow last approach and a long close: a planner's timing errors then cost millimetres, not the grasp
-        # (a diffusion planner on privileged state, 3,000 steps, 10 demos: 7/10 against 1/10 with speed 0.4, 5 waits)
+        # (a planner trained on such demonstrations grasps far more often than on ones with speed 0.4, 5 waits)
         yield from self._go(rng, g + j, yaw, open_, tol=0.006, speed=0.2, max_steps=40)
         yield from self._wait(1.0, 8)
         carry = 0.27 if dst == "cabinet" else 0.18
@@ -1141,7 +1143,15 @@ def make_env(suite: str, task, robot: str = "panda", image_size: int = 128, seed
 
 
 def record_episode(env: Env, seed: int, labels: bool = False) -> dict:
-    """Roll out the scripted expert from reset(seed) and return one episode in the contracts.md format."""
+    """Roll out the scripted expert from reset(seed) until it ends (success, instability or the step limit) and
+    return the episode of T steps as a dict; step t pairs the observation at t with the expert's action from it:
+        suite, task, instruction, robot: str;  seed: int;  success: bool (info["success"] of the last step)
+        cameras: list[str], the V views (empty without rendering);  image_size: int (H = W)
+        objects: list[str], the task-relevant phrases named in the instruction (Task.objects)
+        rgb: list of T lists of V 1-D uint8 tensors, each a lossless PNG of an (H, W, 3) frame (encode_png;
+             decode_rgb(ep) -> (T, V, H, W, 3) uint8)
+        proprio (T, PROPRIO_DIM) float32;  state (T, STATE_DIM) float32 (env.state());  actions (T, 7) float32
+        labels (only with labels=True): stack_labels' dict of privileged labels (the section at the end)"""
     obs, _ = env.reset(seed=seed)
     rgb, proprio, state, actions, lab = [], [], [], [], []
     groups = env.label_groups() if labels else None
@@ -1216,8 +1226,112 @@ def bench(steps: int = 300, image_size: int = 128, robot: str = "panda") -> dict
             "robot": robot}
 
 
+# ---------------------------------------------------------------------------------------------- gymnasium
+_GYM_ENV_CLASS = None   # built at the first gym_env call: gymnasium is optional and imported only there
+
+
+def gym_env(suite: str, task, robot: str = "panda", image_size: int = 128, render_mode: str | None = "rgb_array",
+            max_steps: int = None, seed: int = 0, cameras: list = None, cfg: SimConfig = CFG):
+    """make_env(suite, task, ...) as a gymnasium.Env (gymnasium is optional: `pip install gymnasium`).
+
+    task: index or name, as make_env; seed seeds the layouts of resets without a seed, as make_env's.
+    observation_space: Dict(rgb=Box(0, 255, (V, H, W, 3), uint8), proprio=Box((PROPRIO_DIM,), float32)), numpy
+    arrays as gymnasium's spaces hold them (the proprio bounds, the same for every robot: the workspace, unit
+    rotation entries, the widest gripper and every arm's joint ranges, with slack for soft limits). The
+    instruction is constant per env, so it is no observation: reset's info carries it (with "task"), and so does
+    the env's `instruction`.
+    action_space: Box(-1, 1, (7,), float32), as Env.step (out-of-range entries clipped, NaN refused).
+    reset(seed=None, options=None) -> (obs, info);  step(action) -> (obs, reward, terminated, truncated, info);
+    info["is_success"] (bool): env.success() after reset, the step's success after each step.
+    render() -> (H, W, 3) uint8 frame of the first camera (agentview by default) with render_mode="rgb_array";
+    None with render_mode=None. expert_action() -> (7,) float32 array, the scripted expert's next action;
+    `sim` is the wrapped Env. The env carries an EnvSpec, so gymnasium.make(env.spec) builds another like it."""
+    global _GYM_ENV_CLASS
+    try:
+        import gymnasium
+        from gymnasium.envs.registration import EnvSpec
+    except ImportError as e:
+        raise ImportError("sim.gym_env needs gymnasium (optional): pip install gymnasium") from e
+    if render_mode not in (None, "rgb_array"):
+        raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+    if cameras is not None and not list(cameras):
+        raise ValueError("gym_env needs at least one camera (its observation holds images)")
+    if _GYM_ENV_CLASS is None:
+        _GYM_ENV_CLASS = _make_gym_env_class(gymnasium)
+    sim = make_env(suite, task, robot, image_size, seed=seed, render=True, cameras=cameras, max_steps=max_steps,
+                   cfg=cfg)
+    env = _GYM_ENV_CLASS(sim, render_mode)
+    env.spec = EnvSpec(id=f"ssi/{sim.task.name}-{robot}-v0", entry_point=gym_env,
+                       kwargs=dict(suite=suite, task=sim.task.name, robot=robot, image_size=image_size,
+                                   render_mode=render_mode, max_steps=max_steps, seed=seed, cameras=cameras, cfg=cfg))
+    return env
+
+
+def _make_gym_env_class(gymnasium):
+    """The gymnasium.Env class behind gym_env, made once gymnasium is imported (spaces hold numpy arrays: tensors
+    are converted at this boundary, with Tensor.numpy)."""
+    spaces = gymnasium.spaces
+
+    class SimGymEnv(gymnasium.Env):
+        metadata = {"render_modes": ["rgb_array"], "render_fps": 20}   # 20 Hz control
+
+        def __init__(self, sim: Env, render_mode: str | None):
+            self.sim, self.render_mode = sim, render_mode
+            self.instruction = sim.task.instruction
+            S, V = sim.image_size, len(sim.cameras)
+            # the same bounds for every robot, as the proprio layout is, so that one space serves all embodiments
+            lo, hi = torch.zeros(PROPRIO_DIM), torch.zeros(PROPRIO_DIM)
+            lo[:3], hi[:3] = -2.0, 2.0                       # tool position (m): beyond every arm's reach
+            lo[3:9], hi[3:9] = -1.0, 1.0                     # rotation-matrix entries
+            lo[9], hi[9] = -0.01, 2 * max(a.stroke for a in ARMS.values()) + 0.01   # gripper opening (m)
+            for i in range(7):                               # joint i over all arms (0 where an arm has fewer)
+                rng = [a.links[i][4] if i < len(a.links) else (0.0, 0.0) for a in ARMS.values()]
+                lo[10 + i], hi[10 + i] = min(r[0] for r in rng) - 0.1, max(r[1] for r in rng) + 0.1
+            self.observation_space = spaces.Dict({
+                "rgb": spaces.Box(0, 255, (V, S, S, 3), "uint8"),
+                "proprio": spaces.Box(lo.numpy(), hi.numpy(), (PROPRIO_DIM,), "float32")})
+            self.action_space = spaces.Box(-1.0, 1.0, (7,), "float32")
+            self._frame = None   # the first camera's frame of the last observation (render)
+
+        def _convert(self, obs: Observation) -> dict:
+            rgb = obs["rgb"]
+            if self.render_mode == "rgb_array":
+                self._frame = rgb[0].clone()
+            return {"rgb": rgb.numpy(), "proprio": obs["proprio"].numpy()}
+
+        def reset(self, *, seed: int | None = None, options: dict | None = None):
+            """New layout (from seed, else the env's own stream) -> (obs, info); options are unused."""
+            super().reset(seed=seed)
+            obs, info = self.sim.reset(seed=seed)
+            info["is_success"] = bool(self.sim.success())
+            return self._convert(obs), info
+
+        def step(self, action):
+            if self.sim._expert is None:
+                raise gymnasium.error.ResetNeeded("call reset() before step()")
+            obs, reward, terminated, truncated, info = self.sim.step(action)
+            info["is_success"] = bool(info["success"])
+            return self._convert(obs), reward, terminated, truncated, info
+
+        def render(self):
+            if self.render_mode is None:
+                return None
+            if self._frame is None:
+                raise gymnasium.error.ResetNeeded("call reset() before render()")
+            return self._frame.clone().numpy()
+
+        def expert_action(self):
+            """The scripted expert's next action, (7,) float32 (call after reset)."""
+            return self.sim.expert_action().numpy()
+
+        def close(self):
+            self.sim.close()
+
+    return SimGymEnv
+
+
 # ---- privileged labels ----
-# Privileged labels (issue 2 §3): metric depth, per-geom segmentation, per-object boxes and what exact 2D point
+# Privileged labels: metric depth, per-geom segmentation, per-object boxes and what exact 2D point
 # tracks need (geom -> body, body and camera poses per frame). Only for training perception and for tests, never
 # for the policy. Per step `record_episode` calls `frame_labels` + `pose_labels`, then `stack_labels` once:
 #   labels = stack_labels([frame_labels(m, d, r, cams, groups) | pose_labels(m, d, cams) for each step], m, cams, groups)
@@ -1232,7 +1346,7 @@ def bench(steps: int = 300, image_size: int = 128, robot: str = "panda") -> dict
 
 BOX_MIN_PIXELS = 4  # fewer visible pixels than a 2x2 patch is no trustworthy detection target at 128^2
 TRACK_DEPTH_TOL = (0.005, 0.01)  # metres + fraction of depth: above mm quantisation, below any occluder's thickness
-PNG_LEVEL = 4  # zlib level: 24% smaller RGB frames than level 1 at about the same encode time (levels 6+ cost 2x+)
+PNG_LEVEL = 4  # zlib level: ~24% smaller RGB frames than level 1 at about the same encode time
 
 
 def encode_png(img: torch.Tensor) -> torch.Tensor:
@@ -1360,7 +1474,7 @@ def pose_labels(model: mujoco.MjModel, data: mujoco.MjData, cameras: list[str]) 
 
 def stack_labels(per_step: list[dict], model: mujoco.MjModel, cameras: list[str],
                  groups: list[tuple[str, list[int]]]) -> dict:
-    """T per-step (frame_labels | pose_labels) dicts -> the episode's "labels" dict (format in the module docs):
+    """T per-step (frame_labels | pose_labels) dicts -> the episode's "labels" dict (storage: this section's notes):
     depth/seg as lists T of lists V of 16-bit PNGs, boxes (T,V,K,4), box_valid (T,V,K), box_names (K,),
     geom_body (ngeom,), body_xpos (T,nbody,3), body_xmat (T,nbody,3,3), cam_xpos (T,V,3), cam_xmat (T,V,3,3),
     cam_fovy (V,) degrees."""

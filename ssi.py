@@ -20,6 +20,8 @@ Library use:
     tokens, mask = text_features(["pick up the red cube and place it on the plate"])   # (1, L, 64), (1, L)
     targets = target_actions(ep["actions"], ep["proprio"])   # (T, 7): the tool positions the deltas commanded
 """
+from __future__ import annotations
+
 import argparse
 import fcntl
 import functools
@@ -134,155 +136,12 @@ def _bert_features(texts: list[str], path: str, dim: int) -> tuple[torch.Tensor,
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Files: every write goes to a temp name and is renamed, every read is weights_only (no code execution).
-
-def tmp_name(path: str, suffix: str = "") -> str:
-    # one temp name per process: two trainings side by side that both build the same shared SSI cache would
-    # otherwise write one temp file at once, and one of them rename the other's half-written file
-    return f"{path}.{os.getpid()}.tmp{suffix}"
-
-
-def atomic_save(obj, path: str) -> None:
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = tmp_name(path)
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def atomic_write_bytes(data: bytes, path: str) -> None:
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = tmp_name(path)
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
-def atomic_write_text(text: str, path: str) -> None:
-    atomic_write_bytes(text.encode(), path)
-
-
-def build_once(path: str, build) -> bool:
-    """Call build(), which writes `path`, unless `path` exists. Two trainings started side by side share the
-    perception modules and SSI caches: the second waits on a lock file beside `path` while the first builds it,
-    then reuses it, instead of spending the same minutes again. Returns whether this process built it."""
-    if os.path.exists(path):   # built already: no lock file to create, so a read-only perception folder still serves
-        return False
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    with open(path + ".lock", "a") as lock:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            print(f"waiting for another process to build {path}", flush=True)
-            fcntl.flock(lock, fcntl.LOCK_EX)
-        if os.path.exists(path):
-            return False
-        build()
-        return True
-
-
-def load_file(path: str, what: str = "file"):
-    if not os.path.exists(path):
-        raise ValueError(f"{what} {path} does not exist")
-    try:
-        return torch.load(path, weights_only=True, map_location="cpu")
-    except Exception as e:  # truncated, foreign, or a pickle that would need code execution
-        raise ValueError(f"{what} {path} cannot be read as a weights-only torch file "
-                         f"({type(e).__name__}: {str(e).splitlines()[0][:120]})") from None
-
-
-def git_commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
-                             cwd=os.path.dirname(os.path.abspath(__file__)))
-        return out.stdout.strip() or "nogit"
-    except (OSError, subprocess.SubprocessError):
-        return "nogit"
-
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# Demonstrations.
-
-def task_indices(suite: str, tasks: int | None) -> list[int]:
-    n = len(sim.SUITES[suite])
-    if tasks is not None and tasks > n:
-        raise ValueError(f"--tasks {tasks} is more than the {n} tasks of suite {suite!r}")
-    return list(range(tasks or n))
-
-
-def collect(suite: str, robot: str, tasks: list[int], episodes: int, out: str, labels: bool = False,
-            seed: int = 0, image_size: int = 128) -> tuple[int, int]:
-    """Records `episodes` expert rollouts per task into `out`, one file per successful one; returns (kept, tried).
-
-    Files already there are kept (an interrupted collection resumes), and count as kept.
-    """
-    from tqdm import tqdm
-    os.makedirs(out, exist_ok=True)
-    kept = tried = 0
-    bar = tqdm(total=len(tasks) * episodes, desc=f"collect {suite}/{robot}", unit="ep")
-    for k in tasks:
-        name = sim.SUITES[suite][k].name
-        env = None
-        for i in range(episodes):
-            s = demo_seed(k, i, seed)
-            path = os.path.join(out, f"{name}-{s}.pt")
-            tried += 1
-            if os.path.exists(path):
-                kept += 1
-            else:
-                env = env or sim.make_env(suite, k, robot=robot, image_size=image_size, seed=s)
-                ep = sim.record_episode(env, s, labels=labels)
-                if ep["success"]:
-                    atomic_save(ep, path)
-                    kept += 1
-            bar.update(1)
-            bar.set_postfix(kept=f"{kept}/{tried}")
-        if env is not None:
-            env.close()
-    bar.close()
-    return kept, tried
-
-
-def demo_files(folder: str, suite: str, tasks: list[int], per_task: int, skip: int = 0) -> list[tuple[str, int]]:
-    """(path, task) of kept demonstrations skip … skip+per_task−1 of each task, in seed order."""
-    out = []
-    for k in tasks:
-        name = sim.SUITES[suite][k].name
-        files = sorted((f for f in os.listdir(folder) if f.startswith(name + "-") and f.endswith(".pt")),
-                       key=lambda f: int(f[len(name) + 1:-3])) if os.path.isdir(folder) else []
-        if len(files) < skip + per_task:
-            raise ValueError(f"{folder} holds {len(files)} demonstrations of task {name!r}, {skip + per_task} "
-                             f"needed; run: python ssi.py collect --suite {suite} --labels --episodes {skip + per_task}")
-        out += [(os.path.join(folder, f), k) for f in files[skip:skip + per_task]]
-    return out
-
-
-def load_labelled(path: str) -> dict:
-    ep = load_file(path, "episode")
-    if "labels" not in ep:
-        raise ValueError(f"episode {path} has no privileged labels; perception training needs episodes recorded "
-                         f"with: python ssi.py collect --labels")
-    return ep
-
-
-def cmd_collect(a) -> int:
-    out = a.out or os.path.join("data", f"{a.suite}_{a.robot}")
-    kept, tried = collect(a.suite, a.robot, task_indices(a.suite, a.tasks), a.episodes, out, a.labels, a.seed,
-                          a.image_size)
-    size = sum(os.path.getsize(os.path.join(out, f)) for f in os.listdir(out) if f.endswith(".pt"))
-    print(f"{out}: {size / 2 ** 20:.1f} MiB")
-    print(f"expert success: {kept}/{tried}")
-    return 0
-
-
-
-# ---------------------------------------------------------------------------------------------------------------
 # The run's configuration. config.json holds this plus every module's config, the variant and the git commit.
 
 STAGES = ("all", "collect", "depth", "layout", "motion", "planner")
-# LGOL and ICMP training steps per suite, the fewest measured that meet their held-out targets (figures at
-# TrainConfig.layout_steps and .motion_steps): the long suite's videos are ~1.5x as long (two objects move in turn)
-# and both its modules need twice the others' steps
+# LGOL and ICMP training steps per suite, the fewest that meet their held-out targets (boxes: recall ≥ 0.95 at
+# precision ≥ 0.9; tracks: error ≤ half that of points that stay still): the long suite's videos are ~1.5x as long
+# (two objects move in turn) and both its modules need twice the others' steps
 LAYOUT_STEPS = {"spatial": 750, "goal": 750, "object": 750, "long": 1500}
 MOTION_STEPS = {"spatial": 7000, "goal": 7000, "object": 7000, "long": 14000}
 
@@ -293,40 +152,34 @@ class TrainConfig:
     robot: str = "panda"
     tasks: int | None = None        # first N tasks of the suite (None: all ten)
     demos: int = 10                 # demonstrations per task for the planner (the paper's 10-demo setting)
-    perception_demos: int = 12      # labelled videos per task for depth / layout / motion (action-free; ATM uses
-                                    # 45 of 50: 12 leaves the planner most of the default run's 45 minutes)
+    perception_demos: int = 12      # labelled videos per task for depth / layout / motion (action-free; ATM uses 45
+                                    # of 50: 12 leaves the planner most of the default run's 45 minutes)
     held_out: int = 2               # of those, per task, kept out of perception training for its figures
     variant: str = "ssi"
     preset: str = "cpu"
     seed: int = 0
-    steps: int = 3000               # planner optimisation steps (batch 64: 838 s of stop 24's default run)
+    steps: int = 3000               # planner optimisation steps, batch 64
     batch: int = 64
     depth_steps: int = 500
-    layout_steps: int | None = None # None: the suite's LAYOUT_STEPS. Held-out recall / precision of named objects
-                                    # (target ≥ 0.95 / ≥ 0.9): 250 steps 0.942 / 0.944 (spatial); 750 steps 0.976 /
-                                    # 0.976 (spatial), 0.971 / 0.974 (goal), 0.960 / 0.964 (object), 0.943 / 0.950
-                                    # (long); 1500 steps spatial 0.983 / 0.987, long 0.966 / 0.971. 8 phrases a
-                                    # frame, ~0.55 s a step at 2 threads (stop 24: spatial at 1500 steps was 850
-                                    # s of a 2,883 s default run, over the 45-minute budget)
-    motion_steps: int | None = None # None: the suite's MOTION_STEPS. Held-out ADE against 'points stay still'
-                                    # (target ≤ 0.5×): spatial 700 steps 0.75×, 2100 0.55×, 3500 0.46×, 7000
-                                    # 0.35×; goal (more motion per scene) 3500 0.56×, 7000 0.44×; object 7000
-                                    # 0.35×; long 7000 0.58×, 14000 0.48×; ~12 steps/s at 2 threads here
+    layout_steps: int | None = None # None: the suite's LAYOUT_STEPS, where held-out recall / precision of named
+                                    # objects reach 0.95 / 0.9
+    motion_steps: int | None = None # None: the suite's MOTION_STEPS, where held-out track error falls to half that
+                                    # of points that stay still
     perception_batch: int = 32
     frame_stride: int = 4           # perception trains on every 4th frame: neighbours are near-duplicates
     motion_stride: int = 2          # track windows start every 2nd frame
     motion_size: int = 64           # motion training frames are kept at this size (the cpu model's input)
     boxes_per_phrase: int = 4       # LGOL boxes kept per phrase (a suite has at most two identical objects)
-    actions: str = "delta"          # what the planner predicts: "delta" = the demonstrations' OSC delta actions
-                                    # (LIBERO's); "target" = the tool positions they commanded, turned back into a
-                                    # delta from the measured pose as each is executed (Diffusion Policy's position
-                                    # control, which it found better than velocity control)
+    actions: str = "target"         # what the planner predicts: "target" = the tool positions the demonstrations
+                                    # commanded, turned back into a delta from the measured pose as each is executed
+                                    # (Diffusion Policy's position control, which it found better than velocity
+                                    # control, and so it is here); "delta" = the recorded OSC delta actions (LIBERO's)
     shift: float = 4 / 128          # planner augmentation: ±4 px at 128², the same on RGB, D, B and T
+    state_shift: float = 0.0        # the state variant's augmentation: the scene and the tool translated together
+                                    # by up to ± this many metres in x and y (objects, tool position, targets)
     sampler: str = "ddpm16"         # rollouts sample with stochastic DDPM over 16 of the 100 steps: on the same
-                                    # 4-task weights, of 240 rollouts, ssi 73.3% and dp 82.5% where DDIM-16 (the
-                                    # paper's robot setting) made 53.3% and 48.8%; DDIM-100 was no better (the
-                                    # noise, not the step count), DDPM-100 (its simulation setting) ssi 76.2% at
-                                    # 2.7× the time
+                                    # weights it beat deterministic DDIM-16 (the paper's robot setting) by 20–30
+                                    # points, and matched DDPM-100 (its simulation setting) at a sixth of the time
     checkpoint_every: int = 500
     curve_every: int = 0            # every N planner steps (0 = never) the EMA weights roll out on curve_episodes
     curve_episodes: int = 4         # fixed held-out initial states per task (CURVE_SEED), as Diffusion Policy
@@ -358,8 +211,8 @@ def save_config(run: str, tc: TrainConfig, cfgs: dict, resume: bool = False) -> 
     path, commit = os.path.join(run, "config.json"), git_commit()
     doc = {"train": asdict(tc), **{k: asdict(v) for k, v in cfgs.items()}, "commit": commit}
     if resume:
-        # a run continued at a later commit keeps the commit it started at (its result files are named for it) and
-        # lists the commits it was continued at, so a run trained across commits says so
+        # a run continued at a later commit keeps the commit it started at and lists the commits it was continued
+        # at, so a run trained across commits says so
         with open(path) as f:
             old = json.load(f)
         doc["commit"] = old.get("commit", "nogit")
@@ -374,8 +227,6 @@ def load_config(run: str) -> tuple[TrainConfig, dict]:
     try:
         with open(path) as f:
             doc = json.load(f)
-        # runs trained before the sampler was a setting stored DDIM's step count; they sample as any run now
-        doc["train"].pop("ddim_steps", None)
         tc = TrainConfig(**doc["train"])
         return tc, {"depth": depth.DepthConfig(**doc["depth"]), "layout": layout.LayoutConfig(**doc["layout"]),
                     "motion": motion.MotionConfig(**doc["motion"]), "planner": planner.PlannerConfig(**doc["planner"])}
@@ -399,6 +250,45 @@ def load_module(cls, cfg, path: str) -> torch.nn.Module:
     model = cls(cfg)
     model.load_state_dict(blob["state_dict"])
     return model.eval()
+
+
+def reads_ssi(pcfg) -> bool:
+    """False for a planner of RGB and proprio only (dp): it needs no perception module at all."""
+    return pcfg.use_depth or pcfg.use_layout or pcfg.use_tracks
+
+
+def reads_images(pcfg) -> bool:
+    """False for the state ceiling: its rollouts need no camera at all."""
+    return pcfg.use_rgb or reads_ssi(pcfg)
+
+
+def sampling_of(variant: str) -> str:
+    return "uniform" if variant == "uniform" else "hybrid"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The action representation: the recorded OSC deltas, or the tool positions they commanded.
+
+ACTIONS = ("delta", "target")
+
+
+def target_actions(actions: torch.Tensor, proprio: torch.Tensor, pos_scale: float = sim.SimConfig.pos_scale
+                   ) -> torch.Tensor:
+    """Delta actions (..., 7) with the proprio (..., PROPRIO_DIM) they were taken at → position-target actions: xyz
+    the tool position each one commanded (measured position + scaled delta, world frame, metres); rotation deltas
+    and the gripper unchanged."""
+    out = actions.clone()
+    out[..., :3] = proprio[..., :3] + actions[..., :3] * pos_scale
+    return out
+
+
+def delta_action(target: torch.Tensor, proprio: torch.Tensor, pos_scale: float = sim.SimConfig.pos_scale
+                 ) -> torch.Tensor:
+    """Position-target actions (..., 7) → the simulator's delta actions from the measured tool position in proprio
+    (..., PROPRIO_DIM) (env.step clips them to [-1, 1]); the inverse of target_actions."""
+    out = target.clone()
+    out[..., :3] = (target[..., :3] - proprio[..., :3].to(target)) / pos_scale
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -434,7 +324,7 @@ class PerceptionComposer:
         dev = frames.device
         flat = frames.flatten(0, 1)
         # the three networks traced (planner.traced, sharing their weights): at one frame of two views Python's
-        # per-module overhead was a quarter of perception, 22 → 17 ms here
+        # per-module overhead is a quarter of perception
         feats, _ = planner.traced(self.depth_net, "forward", frames)(frames)
         P = max(len(p) for p in phrases)
         rows = [tuple(p) + (p[-1],) * (P - len(p)) for p in phrases]   # pad by repeating: boxes are max-merged
@@ -456,70 +346,8 @@ class PerceptionComposer:
         return out
 
 
-
 # ---------------------------------------------------------------------------------------------------------------
-# Logging: log.jsonl (one JSON object a line) and a loss-curve PNG drawn with OpenCV.
-
-class RunLog:
-    def __init__(self, path: str):
-        self.path = path
-
-    def write(self, **row) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps({"time": round(time.time(), 2), **row}) + "\n")
-
-    def rows(self) -> list[dict]:
-        if not os.path.exists(self.path):
-            return []
-        with open(self.path) as f:
-            return [json.loads(line) for line in f if line.strip()]
-
-
-def plot_losses(log: RunLog, path: str) -> None:
-    import cv2
-    curves: dict[str, list[tuple[int, float]]] = {}
-    for r in log.rows():
-        if "loss" in r and "stage" in r:
-            curves.setdefault(r["stage"], []).append((r["step"], r["loss"]))
-    if not curves:
-        return
-    pw, ph = 320, 200
-    img = torch.full((ph * len(curves), pw, 3), 255, dtype=torch.uint8).numpy()
-    for k, (stage, pts) in enumerate(curves.items()):
-        steps = torch.tensor([p[0] for p in pts], dtype=torch.float32)
-        ys = torch.tensor([p[1] for p in pts], dtype=torch.float32).clamp_min(1e-8).log10()
-        x = 30 + (steps - steps.min()) / (steps.max() - steps.min()).clamp_min(1) * (pw - 40)
-        y = ph * k + 20 + (ys.max() - ys) / (ys.max() - ys.min()).clamp_min(1e-6) * (ph - 40)
-        line = torch.stack([x, y], 1).round().int().numpy().reshape(-1, 1, 2)
-        cv2.polylines(img, [line], False, (40, 90, 200), 1, cv2.LINE_AA)
-        cv2.putText(img, f"{stage}: log10 loss {ys.max():.2f} .. {ys.min():.2f}", (30, ph * k + 14),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    ok, buf = cv2.imencode(".png", img)
-    atomic_write_bytes(buf.tobytes(), path)
-
-
-def plot_success(log: RunLog, path: str) -> None:
-    """The learning curve's points (log rows of stage "curve") as success (0-100%) against planner steps."""
-    import cv2
-    pts = [(r["step"], r["success"]) for r in log.rows() if r.get("stage") == "curve"]
-    if not pts:
-        return
-    pw, ph, x0, y0 = 360, 220, 40, 20
-    img = torch.full((ph, pw, 3), 255, dtype=torch.uint8).numpy()
-    last = max(p[0] for p in pts)
-    xy = [(x0 + round(s / last * (pw - x0 - 15)), ph - y0 - round(v * (ph - 2 * y0))) for s, v in pts]
-    for v in (0.0, 0.5, 1.0):
-        y = ph - y0 - round(v * (ph - 2 * y0))
-        cv2.line(img, (x0, y), (pw - 15, y), (220, 220, 220), 1)
-        cv2.putText(img, f"{100 * v:.0f}%", (4, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.polylines(img, [torch.tensor(xy).numpy().reshape(-1, 1, 2)], False, (40, 90, 200), 1, cv2.LINE_AA)
-    for p in xy:
-        cv2.circle(img, p, 2, (40, 90, 200), -1)
-    cv2.putText(img, f"success on held-out states, steps 0..{last}", (x0, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                (0, 0, 0), 1, cv2.LINE_AA)
-    ok, buf = cv2.imencode(".png", img)
-    atomic_write_bytes(buf.tobytes(), path)
-
+# Perception training: one loop for every stage, then each module's data and figures.
 
 def fit(stage: str, opt: torch.optim.Optimizer, steps: int, step_fn, log: RunLog) -> float:
     """The one loop of the perception stages: step_fn(i) runs module.train_step on a fresh batch; cosine lr."""
@@ -668,9 +496,9 @@ def track_windows(files: list[tuple[str, int]], tc: TrainConfig, n_query: int = 
         for i, t0 in enumerate(ts.tolist()):
             for v in range(V):
                 tr, vis = sim.episode_tracks(ep, t0, v, pts[i, v] * size, 16)
-                # a point passing near the eye-in-hand camera's plane projects thousands of widths away (1.2%
-                # of the goal suite's points; inf as half floats, and the ICMP loss diverged): it has left the
-                # frame either way, so the target is bounded to one frame beyond each border
+                # a point passing near the eye-in-hand camera's plane projects thousands of widths away (inf as half
+                # floats, and the ICMP loss diverges): it has left the frame either way, so the target is bounded to
+                # one frame beyond each border
                 out["tracks"].append((tr / size).clamp(-1, 2).transpose(0, 1).half())   # (N, 16, 2) normalised
                 out["vis"].append(vis.transpose(0, 1))
         out["frames"].append(F.interpolate(_float_frames(rgb[ts], "cpu").flatten(0, 1), size=(S, S), mode="bilinear",
@@ -748,7 +576,6 @@ def sampling_figures(files: list[tuple[str, int]], tc: TrainConfig, n_query: int
                 for m, part in (("hybrid", tr[:n_query]), ("uniform", tr[n_query:])):
                     moved.setdefault(f"{cam}_{m}", []).append(motion.moving_share(part, (128, 128), moving_px))
     return {f"moving_share_{k}": round(sum(v) / len(v), 4) for k, v in moved.items()}
-
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -840,6 +667,26 @@ def planner_obs(rgb, dep, boxes, scores, tracks, proprio, text, pcfg, image_size
     return obs
 
 
+def translate_scene(proprio: torch.Tensor, state: torch.Tensor, actions: torch.Tensor, tc: TrainConfig,
+                    g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The state variant's augmentation: one random xy offset per sample (±tc.state_shift metres) added to every
+    present object's position, the tool position and, with position targets, the targets. A planner that imitates
+    from 10 demonstrations per task could otherwise replay the nearest one; this asks it to move with the objects.
+    proprio (B, To, PROPRIO_DIM), state (B, To, STATE_DIM), actions (B, H, 7) → the same, translated."""
+    d = torch.zeros(len(state), 1, 3)
+    d[..., :2] = (torch.rand(len(state), 1, 2, generator=g) * 2 - 1) * tc.state_shift
+    objs = state[..., :-1].reshape(*state.shape[:2], sim.STATE_OBJECTS, 9).clone()
+    present = objs[..., 3:].abs().sum(-1, keepdim=True) > 0                    # a padded slot is all zeros
+    objs[..., :3] += d[:, :, None] * present
+    state = torch.cat([objs.flatten(2), state[..., -1:]], -1)
+    proprio = proprio.clone()
+    proprio[..., :3] += d
+    if tc.actions == "target":
+        actions = actions.clone()
+        actions[..., :3] += d
+    return proprio, state, actions
+
+
 def planner_batch(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig, g: torch.Generator, device,
                   augment: bool = True) -> tuple[dict, torch.Tensor]:
     """Samples at global step indices idx (B,): To observation steps ending at t, and the chunk of H actions starting
@@ -874,11 +721,12 @@ def planner_batch(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig, g: torc
             tracks = tracks + shift[:, :, :, None, None]
         gain = 1 + (torch.rand(B, 1, V, 1, 1, 1, generator=g) * 2 - 1) * 0.2        # brightness jitter
         rgb = (rgb * gain).clamp(0, 1)
+    proprio, state = cache["proprio"][o], cache["state"][o] if "state" in cache else None
+    if augment and state is not None and tc.state_shift:
+        proprio, state, a = translate_scene(proprio, state, a, tc, g)
     text = cache["text"][ep][:, None].expand(-1, To, -1)
-    obs = planner_obs(rgb, dep, boxes, scores, tracks, cache["proprio"][o], text, pcfg, cache["image_size"],
-                      cache["state"][o] if "state" in cache else None)
+    obs = planner_obs(rgb, dep, boxes, scores, tracks, proprio, text, pcfg, cache["image_size"], state)
     return {k: v.to(device) for k, v in obs.items()}, a.to(device)
-
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -931,8 +779,7 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
         sched.load_state_dict(st["sched"])
         if rank == 0:
             g.set_state(st["rng"])
-            if "noise_rng" in st:   # older checkpoints lack it: their noise restarts from step 0's stream
-                torch.set_rng_state(st["noise_rng"])
+            torch.set_rng_state(st["noise_rng"])
             if device.type == "cuda" and "cuda_rng" in st:   # absent when the run began on the CPU
                 torch.cuda.set_rng_state(st["cuda_rng"], device)
     net = DistributedDataParallel(model) if world > 1 else model
@@ -968,201 +815,8 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# `train`: collect → depth → layout → motion → planner. Perception is trained once per suite, robot, preset, task
-# set and demonstration files (it never sees actions, so every planner variant and seed shares it) under
-# runs/_perception/, and copied into each run folder.
-
-CACHE_VERSION = 2   # 2: the instruction vector per episode; a cache of another version is rebuilt, not misread
-PERCEPTION_FIELDS = ("suite", "robot", "preset", "perception_demos", "depth_steps", "layout_steps", "motion_steps",
-                     "perception_batch", "frame_stride", "motion_stride", "motion_size", "text_backend")
-
-
-def files_key(files: list[tuple[str, int]]) -> str:
-    """The episode files' names and sizes, hashed: re-collected demonstrations get new perception weights and SSI
-    caches instead of silently reusing those made from the old ones."""
-    names = [(os.path.basename(p), os.path.getsize(p)) for p, _ in files]
-    return hashlib.sha1(json.dumps(names).encode()).hexdigest()[:10]
-
-
-def perception_dir(tc: TrainConfig, tasks: list[int], data: str) -> str:
-    """One folder per perception setting: what it was trained from and how (a hash of those fields and files)."""
-    try:
-        files = demo_files(data, tc.suite, tasks, tc.perception_demos)
-    except ValueError:    # a planner of RGB only (dp) may run on fewer episodes than perception needs
-        files = []
-    key = json.dumps([getattr(tc, f) for f in PERCEPTION_FIELDS] + [len(tasks), files_key(files)])
-    return os.path.join("runs", "_perception", f"{tc.suite}-{tc.robot}-{hashlib.sha1(key.encode()).hexdigest()[:10]}")
-
-
-def held_out(tc: TrainConfig) -> int:
-    return max(0, min(tc.held_out, tc.perception_demos - 1))
-
-
-def run_perception_stage(stage: str, tc: TrainConfig, cfgs: dict, data: str, tasks: list[int], device) -> None:
-    pdir = perception_dir(tc, tasks, data)
-    path = os.path.join(pdir, f"{stage}.pt")
-    if not build_once(path, lambda: train_perception_stage(stage, tc, cfgs, data, tasks, device, path)):
-        print(f"{stage}: reusing {path}")
-
-
-def train_perception_stage(stage: str, tc: TrainConfig, cfgs: dict, data: str, tasks: list[int], device,
-                           path: str) -> None:
-    log = RunLog(os.path.join(os.path.dirname(path), "log.jsonl"))
-    n_test = held_out(tc)
-    train_files = demo_files(data, tc.suite, tasks, tc.perception_demos - n_test)
-    test_files = demo_files(data, tc.suite, tasks, n_test, skip=tc.perception_demos - n_test) if n_test else \
-        train_files
-    t0 = time.time()
-    if stage in ("depth", "layout"):
-        train, test = frame_set(train_files, tc.frame_stride), frame_set(test_files, tc.frame_stride)
-        fn = train_depth if stage == "depth" else train_layout
-        model, figures = fn(tc, cfgs[stage], train, test, device, log)
-    else:
-        train, test = track_windows(train_files, tc), track_windows(test_files, tc)
-        model, figures = train_motion(tc, cfgs["motion"], train, test, device, log)
-        figures["sampling"] = sampling_figures(test_files, tc)
-    figures["train_s"] = round(time.time() - t0, 1)
-    print(f"{stage}: {json.dumps(figures)}")
-    log.write(stage=stage, figures=figures)
-    save_module(model.cpu(), cfgs[stage], path)
-
-
-def load_perception(run: str, cfgs: dict, tc: TrainConfig, sampling: str, device) -> PerceptionComposer:
-    nets = [load_module(cls, cfgs[name], os.path.join(run, f"{name}.pt"))
-            for name, cls in (("depth", depth.DepthNet), ("layout", layout.Localiser), ("motion", motion.TrackTransformer))]
-    return PerceptionComposer(*nets, n_points=cfgs["planner"].n_points, sampling=sampling,
-                              boxes_per_phrase=tc.boxes_per_phrase, text_backend=tc.text_backend).to(device)
-
-
-ACTIONS = ("delta", "target")
-
-
-def target_actions(actions: torch.Tensor, proprio: torch.Tensor, pos_scale: float = sim.SimConfig.pos_scale
-                   ) -> torch.Tensor:
-    """Delta actions (..., 7) with the proprio (..., PROPRIO_DIM) they were taken at → position-target actions: xyz
-    the tool position each one commanded (measured position + scaled delta, world frame, metres); rotation deltas
-    and the gripper unchanged."""
-    out = actions.clone()
-    out[..., :3] = proprio[..., :3] + actions[..., :3] * pos_scale
-    return out
-
-
-def delta_action(target: torch.Tensor, proprio: torch.Tensor, pos_scale: float = sim.SimConfig.pos_scale
-                 ) -> torch.Tensor:
-    """Position-target actions (..., 7) → the simulator's delta actions from the measured tool position in proprio
-    (..., PROPRIO_DIM) (env.step clips them to [-1, 1]); the inverse of target_actions."""
-    out = target.clone()
-    out[..., :3] = (target[..., :3] - proprio[..., :3].to(target)) / pos_scale
-    return out
-
-
-def cmd_train(a) -> int:
-    import shutil
-    run = a.out or os.path.join("runs", f"{a.suite}-{a.variant}-{a.seed}")
-    if a.resume:
-        tc, cfgs = load_config(run)
-        tc.steps = a.steps or tc.steps
-    else:
-        if os.path.exists(os.path.join(run, "config.json")) and a.stage in ("all", "planner"):
-            raise ValueError(f"run folder {run} exists: pass --resume to continue it, or --out for a new run")
-        tc = TrainConfig(suite=a.suite, robot=a.robot, tasks=a.tasks, demos=a.demos, variant=a.variant,
-                         preset=a.preset, seed=a.seed, actions=a.actions)
-        for field in ("steps", "batch", "perception_demos", "curve_every", "curve_episodes"):
-            if getattr(a, field):
-                setattr(tc, field, getattr(a, field))
-        if a.perception_steps:
-            tc.depth_steps = tc.layout_steps = tc.motion_steps = a.perception_steps
-        if a.shift is not None:
-            tc.shift = a.shift / 128
-        cfgs = module_configs(tc)
-        # stored in config.json with the rest of the planner's config, so eval and --resume rebuild them
-        shape = {k: v for k, v in (("down_dims", a.unet), ("grid", a.grid)) if v}
-        if shape:
-            cfgs["planner"] = planner.PlannerConfig(**{**asdict(cfgs["planner"]), **shape})
-    device = torch.device(a.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda: no CUDA device is available here; valid: cpu")
-    rank, world = distributed()
-    tasks = task_indices(tc.suite, tc.tasks)
-    data = os.path.join(a.data, f"{tc.suite}_{tc.robot}")
-    stages = ["collect", "depth", "layout", "motion", "planner"] if a.stage == "all" else [a.stage]
-    if a.stage == "all" and not reads_ssi(cfgs["planner"]):
-        stages = ["collect", "planner"]   # dp reads RGB + proprio, state no image: no perception to train for them
-    if tc.variant == "replay":
-        stages = [s for s in stages if s == "collect"] + ["replay"]
-    t_start = time.time()
-    if rank == 0:
-        os.makedirs(run, exist_ok=True)
-        save_config(run, tc, cfgs, a.resume)
-        for stage in stages:
-            if stage == "collect":
-                kept, tried = collect(tc.suite, tc.robot, tasks, max(tc.perception_demos, tc.demos), data,
-                                      labels=True)
-                print(f"expert success: {kept}/{tried}")
-            elif stage in ("depth", "layout", "motion"):
-                run_perception_stage(stage, tc, cfgs, data, tasks, device)
-            elif stage == "replay":   # the run keeps what it replays: each demonstration's seed and actions
-                eps = [load_file(path, "episode") for path, _ in demo_files(data, tc.suite, tasks, tc.demos)]
-                atomic_save({t.name: [(e["seed"], e["actions"]) for e in eps if e["task"] == t.name]
-                             for t in (sim.SUITES[tc.suite][k] for k in tasks)}, os.path.join(run, "replay.pt"))
-        if "planner" in stages and reads_ssi(cfgs["planner"]):
-            pdir = perception_dir(tc, tasks, data)
-            for name in ("depth", "layout", "motion"):
-                src = os.path.join(pdir, f"{name}.pt")
-                if not os.path.exists(src):
-                    raise ValueError(f"{src} is missing: train it first with --stage {name}")
-                dst = os.path.join(run, f"{name}.pt")
-                tmp = tmp_name(dst)
-                shutil.copyfile(src, tmp)
-                os.replace(tmp, dst)
-    barrier()
-    if "planner" in stages:
-        pcfg = cfgs["planner"]
-        ssi_on = reads_ssi(pcfg)
-        files = demo_files(data, tc.suite, tasks, tc.demos)
-        reads = sampling_of(tc.variant) if ssi_on else "state" if pcfg.state_dim else "rgb"
-        cache_path = os.path.join(perception_dir(tc, tasks, data), f"ssi{CACHE_VERSION}-{reads}"
-                                  f"-d{tc.demos}-s{tc.seed}-{pcfg.image_size}-{files_key(files)}.pt")
-        def build_cache():
-            composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if ssi_on else None
-            atomic_save(build_ssi_cache(composer, files, tc.suite, pcfg, device, tc.seed, tc.text_backend),
-                        cache_path)
-        if rank == 0:
-            build_once(cache_path, build_cache)
-        barrier()
-        cache = load_file(cache_path, "SSI cache")
-        if tc.actions == "target":   # the cache keeps the recorded deltas: every variant and seed shares it
-            cache["actions"] = target_actions(cache["actions"], cache["proprio"])
-        log = RunLog(os.path.join(run, "log.jsonl"))
-        curve = tc.curve_every and rank == 0
-        composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if curve and ssi_on else None
-        train_planner(tc, pcfg, cache, run, device, log, a.resume, composer)
-        if rank == 0:
-            plot_losses(log, os.path.join(run, "loss.png"))
-            plot_success(log, os.path.join(run, "success.png"))
-            log.write(stage="train", wall_s=round(time.time() - t_start, 1))
-            print(f"trained {run} in {time.time() - t_start:.0f} s; evaluate with: python ssi.py eval --run {run}")
-    return 0
-
-
-def reads_ssi(pcfg) -> bool:
-    """False for a planner of RGB and proprio only (dp): it needs no perception module at all."""
-    return pcfg.use_depth or pcfg.use_layout or pcfg.use_tracks
-
-
-def reads_images(pcfg) -> bool:
-    """False for the state ceiling: its rollouts need no camera at all."""
-    return pcfg.use_rgb or reads_ssi(pcfg)
-
-
-def sampling_of(variant: str) -> str:
-    return "uniform" if variant == "uniform" else "hybrid"
-
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# `eval`: closed-loop rollouts on initial states no demonstration started from. Perception runs lazily: only for
-# the To frames each plan uses (every n_action_steps), not for every control step.
+# Rollouts and evaluation: closed loop, on initial states no demonstration started from. Perception runs lazily:
+# only for the To frames each plan uses (every n_action_steps), not for every control step.
 
 def perceive(composer: PerceptionComposer | None, obs: dict, phrases: list[str], pcfg, g, device,
              text_backend: str = "hash") -> tuple[dict, dict]:
@@ -1257,61 +911,88 @@ class Outcome:
         return "lifted another object" if self.lifted else "lifted nothing"
 
 
-def run_episode(env, seed: int, act, video: str | None = None) -> tuple[bool, int, Outcome]:
-    """reset(seed), then act(obs) -> (action (7,), the frame to film or None) until the episode ends, each action
-    watched by an Outcome; the frames go to the MP4 `video`. Returns (success, control steps, what it did)."""
-    obs, info = env.reset(seed=seed)
-    outcome, frames, steps = Outcome(env), [], 0
-    while True:
-        action, frame = act(obs)
-        if video:
-            frames.append(frame)
-        outcome.observe(env, action)
-        obs, _, terminated, truncated, info = env.step(action)
-        steps += 1
-        if terminated or truncated:
-            break
-    if video:
-        write_video(frames, video)
-    return bool(info["success"]), steps, outcome
+def run_episodes(envs: list, seeds: list[int], act, videos: list | None = None, keep=None
+                 ) -> list[tuple[bool, int, Outcome]]:
+    """reset(seeds[i]) each env, then step them in lockstep: act(live, obs) -> (actions (len(live), 7), frames to
+    film or None) for the envs still running (`live`: their indices, obs: their observations) until every episode
+    has ended, each action watched by an Outcome; env i's frames go to the MP4 videos[i] (None: none). keep(rows),
+    if given, hears after a step which of the live envs still run. Returns per env (success, control steps, what it
+    did)."""
+    obs = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
+    outcomes = [Outcome(env) for env in envs]
+    frames, steps, done = [[] for _ in envs], [0] * len(envs), [None] * len(envs)
+    live = list(range(len(envs)))
+    while live:
+        actions, shots = act(live, [obs[i] for i in live])
+        for j, i in enumerate(live):
+            if videos and videos[i]:
+                frames[i].append(shots[j])
+            outcomes[i].observe(envs[i], actions[j])
+            obs[i], _, terminated, truncated, info = envs[i].step(actions[j])
+            steps[i] += 1
+            if terminated or truncated:
+                done[i] = (bool(info["success"]), steps[i], outcomes[i])
+        running = [done[i] is None for i in live]
+        if not all(running):
+            if keep is not None:
+                keep(torch.tensor(running))
+            live = [i for i, r in zip(live, running) if r]
+    for i, v in enumerate(videos or []):
+        if v:
+            write_video(frames[i], v)
+    return done
 
 
-def rollout(env, task: int, composer: PerceptionComposer, model, tc: TrainConfig, seed: int, device,
-            video: str | None = None, sampler: str | None = None, action_steps: int | None = None
-            ) -> tuple[bool, int, Outcome]:
-    """One episode of the planner; returns (success, control steps, what it did). sampler: e.g. "ddim16" (default
-    the run's); action_steps: actions executed per predicted chunk (default the planner config's)."""
-    g = torch.Generator().manual_seed(seed)
+def _stacked(steps: list[dict]) -> dict:
+    return {k: torch.stack([s[k] for s in steps]) for k in steps[0]}
+
+
+def rollouts(envs: list, task: int, composer: PerceptionComposer | None, model, tc: TrainConfig, seeds: list[int],
+             device, videos: list | None = None, sampler: str | None = None, action_steps: int | None = None
+             ) -> list[tuple[bool, int, Outcome]]:
+    """The planner on one task's envs stepped in lockstep, one plan call for all of them: env i starts from
+    reset(seeds[i]) and draws its diffusion noise and ICMP query points from generators seeded by seeds[i], so an
+    episode's outcome does not depend on which others share its batch. sampler: e.g. "ddim16" (default the run's);
+    action_steps: actions executed per predicted chunk (default the planner config's). Returns per env (success,
+    control steps, what it did)."""
     method, n_steps = parse_sampler(sampler or tc.sampler)
-    policy = planner.Policy(model, num_steps=n_steps, method=method,
-                            generator=torch.Generator(device=device).manual_seed(seed), n_action_steps=action_steps)
-    phrases = task_phrases(tc.suite, task)
-    pcfg = model.cfg
+    policy = planner.Policy(model, num_steps=n_steps, method=method, n_action_steps=action_steps,
+                            generator=[torch.Generator(device=device).manual_seed(s) for s in seeds])
+    gens = [torch.Generator().manual_seed(s) for s in seeds]
+    phrases, pcfg = task_phrases(tc.suite, task), model.cfg
 
-    def act(obs):
+    def see(i, obs):
         if pcfg.state_dim:   # privileged: the state ceiling's input, read from the simulator
-            obs = {**obs, "state": env.state()}
-        frame = None
-        if video:
-            step, ssi = perceive(composer, obs, phrases, pcfg, g, device, tc.text_backend)
-            frame = torch.cat([draw_ssi(obs["rgb"][v], {k: x[v] for k, x in ssi.items()}) if ssi else obs["rgb"][v]
-                               for v in range(obs["rgb"].shape[0])], 1)
-            action = policy.act(step)
+            obs = {**obs, "state": envs[i].state()}
+        return perceive(composer, obs, phrases, pcfg, gens[i], device, tc.text_backend)
+
+    def act(live, obs):
+        frames = None
+        if videos and any(videos[i] for i in live):
+            seen = [see(i, o) for i, o in zip(live, obs)]
+            frames = [torch.cat([draw_ssi(o["rgb"][v], {k: x[v] for k, x in ssi.items()}) if ssi else o["rgb"][v]
+                                 for v in range(o["rgb"].shape[0])], 1) for o, (_, ssi) in zip(obs, seen)]
+            actions = policy.act(_stacked([step for step, _ in seen]))
         else:
-            action = policy.act(lambda o=obs: perceive(composer, o, phrases, pcfg, g, device, tc.text_backend)[0])
-        action = action.cpu()
+            actions = policy.act(lambda: _stacked([see(i, o)[0] for i, o in zip(live, obs)]))
+        actions = actions.cpu()
         if tc.actions == "target":
-            action = delta_action(action, obs["proprio"], env.cfg.pos_scale)
-        return action, frame
-    return run_episode(env, seed, act, video)
+            actions = delta_action(actions, torch.stack([o["proprio"] for o in obs]), envs[0].cfg.pos_scale)
+        return actions, frames
+    return run_episodes(envs, seeds, act, videos, policy.keep)
 
 
-def replay(env, seed: int, actions: torch.Tensor, video: str | None = None) -> tuple[bool, int, Outcome]:
-    """The replay rung: a demonstration's recorded actions (T, 7) open loop from reset(seed), its own initial state,
-    then holding still (the last gripper command) until the step limit. Returns what rollout() returns."""
-    queue, hold = iter(actions), actions[-1] * torch.tensor([0.0] * 6 + [1.0])
-    return run_episode(env, seed, lambda obs: (next(queue, hold), torch.cat(list(obs["rgb"]), 1) if video else None),
-                       video)
+def replays(envs: list, seeds: list[int], actions: list[torch.Tensor], videos: list | None = None
+            ) -> list[tuple[bool, int, Outcome]]:
+    """The replay rung: each demonstration's recorded actions (T, 7) open loop from reset(seed), its own initial
+    state, then holding still (the last gripper command) until the step limit. Returns what rollouts() returns."""
+    queues = [iter(a) for a in actions]
+    holds = [a[-1] * torch.tensor([0.0] * 6 + [1.0]) for a in actions]
+
+    def act(live, obs):
+        return ([next(queues[i], holds[i]) for i in live],
+                [torch.cat(list(o["rgb"]), 1) if videos and videos[i] else None for i, o in zip(live, obs)])
+    return run_episodes(envs, seeds, act, videos)
 
 
 CURVE_SEED = 999   # the learning curve's initial states: an evaluation seed apart from those eval reports (0, 1, 2)
@@ -1321,19 +1002,24 @@ def curve_success(model, tc: TrainConfig, composer: PerceptionComposer | None, d
     """Success of the planner on tc.curve_episodes fixed held-out initial states per task: one learning-curve point."""
     wins = n = 0
     for k in task_indices(tc.suite, tc.tasks):
-        env = sim.make_env(tc.suite, k, robot=tc.robot, seed=eval_seed(k, 0, CURVE_SEED),
-                           render=reads_images(model.cfg))
-        for i in range(tc.curve_episodes):
-            wins += rollout(env, k, composer, model, tc, eval_seed(k, i, CURVE_SEED), device)[0]
-            n += 1
-        env.close()
+        envs = [sim.make_env(tc.suite, k, robot=tc.robot, render=reads_images(model.cfg))
+                for _ in range(tc.curve_episodes)]
+        seeds = [eval_seed(k, i, CURVE_SEED) for i in range(tc.curve_episodes)]
+        wins += sum(ok for ok, _, _ in rollouts(envs, k, composer, model, tc, seeds, device))
+        n += len(envs)
+        for env in envs:
+            env.close()
     return wins / n
 
 
+EVAL_BATCH = 10   # rollouts stepped in lockstep by default
+
+
 def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sampler: str | None = None,
-             action_steps: int | None = None) -> dict:
+             action_steps: int | None = None, batch: int = EVAL_BATCH) -> dict:
     """Rollouts of a trained run on `episodes` initial states per task no demonstration started from (for the
-    replay rung: its first `episodes` demonstrations per task, each from its own initial state)."""
+    replay rung: its first `episodes` demonstrations per task, each from its own initial state), `batch` of a task
+    at a time in lockstep (the outcomes do not depend on it)."""
     from tqdm import tqdm
     tc, cfgs = load_config(run)
     sampler = sampler or tc.sampler
@@ -1341,10 +1027,10 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     pcfg = cfgs["planner"]
     composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if reads_ssi(pcfg) else None
     action_steps = action_steps or pcfg.n_action_steps
-    model = replays = None
+    model = replays_of = None
     if tc.variant == "replay":
-        replays = load_file(os.path.join(run, "replay.pt"), "replay")
-        episodes = min([episodes] + [len(v) for v in replays.values()])
+        replays_of = load_file(os.path.join(run, "replay.pt"), "replay")
+        episodes = min([episodes] + [len(v) for v in replays_of.values()])
     else:
         model = planner.DAP(pcfg)
         model.load_state_dict(load_file(os.path.join(run, "planner.pt"), "planner weights"))
@@ -1359,41 +1045,417 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     bar = tqdm(total=len(tasks) * episodes, desc=f"eval {tc.suite}", unit="ep")
     for k in tasks:
         name = sim.SUITES[tc.suite][k].name
-        env = sim.make_env(tc.suite, k, robot=tc.robot, image_size=128, seed=eval_seed(k, 0, seed), render=render)
-        won, kinds, grasps = "", dict.fromkeys(Outcome.KINDS, 0), {"success": [], "failed": []}
-        for i in range(episodes):
-            vid = os.path.join(run, "videos", f"{name}-{i}.mp4") if video and i < 2 else None
-            if vid:
-                os.makedirs(os.path.dirname(vid), exist_ok=True)
-            if replays is not None:
-                ok, n, outcome = replay(env, *replays[name][i], vid)
+        envs = [sim.make_env(tc.suite, k, robot=tc.robot, image_size=128, render=render)
+                for _ in range(min(batch, episodes))]
+        results = []
+        for first in range(0, episodes, len(envs)):
+            ids = list(range(first, min(first + len(envs), episodes)))
+            vids = [os.path.join(run, "videos", f"{name}-{i}.mp4") if video and i < 2 else None for i in ids]
+            if any(vids):
+                os.makedirs(os.path.join(run, "videos"), exist_ok=True)
+            if replays_of is not None:
+                results += replays(envs[:len(ids)], *zip(*(replays_of[name][i] for i in ids)), vids)
             else:
-                ok, n, outcome = rollout(env, k, composer, model, tc, eval_seed(k, i, seed), device, vid, sampler,
-                                         action_steps)
-            won += "1" if ok else "0"
+                results += rollouts(envs[:len(ids)], k, composer, model, tc, [eval_seed(k, i, seed) for i in ids],
+                                    device, vids, sampler, action_steps)
+            bar.update(len(ids))
+            bar.set_postfix(task=name[:20], success=f"{sum(ok for ok, _, _ in results)}/{len(results)}")
+        for env in envs:
+            env.close()
+        won = "".join("1" if ok else "0" for ok, _, _ in results)
+        kinds, grasps = dict.fromkeys(Outcome.KINDS, 0), {"success": [], "failed": []}
+        for ok, n, outcome in results:
             kinds[outcome.kind(ok)] += 1
             if outcome.grasp_xy_cm is not None:
                 grasps["success" if ok else "failed"].append(outcome.grasp_xy_cm)
             total_steps += n
-            bar.update(1)
-            bar.set_postfix(task=name[:20], success=f"{won.count('1')}/{i + 1}")
-        env.close()
         per_task[name] = won.count("1") / episodes
         outcomes[name] = kinds
         wins_by_rollout[name] = won
         grasp_cm[name] = {k: round(_median(v), 2) if v else None for k, v in grasps.items()}
     bar.close()
     mean = sum(per_task.values()) / len(per_task)
-    return {"suite": tc.suite, "robot": tc.robot, "variant": tc.variant, "seed": tc.seed, "eval_seed": seed,
-            "demos": tc.demos, "steps": tc.steps, "preset": tc.preset, "sampler": sampler, "episodes": episodes,
-            "n_tasks": len(tasks), "actions": tc.actions, "shift": tc.shift,
-            "unet": unet_name(pcfg.down_dims), "grid": pcfg.grid,
-            "action_steps": action_steps, "perception": perception_name(tc),
-            "tasks": per_task, "outcomes": outcomes, "grasp_xy_cm_median": grasp_cm, "rollouts": wins_by_rollout,
+    return {"setting": result_setting(tc, pcfg, sampler, action_steps), "seed": tc.seed, "eval_seed": seed,
+            "episodes": episodes, "tasks": per_task, "outcomes": outcomes, "grasp_xy_cm_median": grasp_cm, "rollouts": wins_by_rollout,
             "mean": mean, "wall_s": round(time.time() - t0, 1), "control_steps": total_steps, "run": run,
             "commit": git_commit(), "train_commit": _run_commit(run),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
+
+# ===============================================================================================================
+# Plumbing: files, logging, demonstrations, and the commands (train, eval, table, compare, protocol, bench, the
+# command line) that drive the method above.
+
+# ---------------------------------------------------------------------------------------------------------------
+# Files: every write goes to a temp name and is renamed, every read is weights_only (no code execution).
+
+def tmp_name(path: str, suffix: str = "") -> str:
+    # one temp name per process: two trainings side by side that both build the same shared SSI cache would
+    # otherwise write one temp file at once, and one of them rename the other's half-written file
+    return f"{path}.{os.getpid()}.tmp{suffix}"
+
+
+def atomic_save(obj, path: str) -> None:
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = tmp_name(path)
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def atomic_write_bytes(data: bytes, path: str) -> None:
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = tmp_name(path)
+    with open(tmp, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def atomic_write_text(text: str, path: str) -> None:
+    atomic_write_bytes(text.encode(), path)
+
+
+def build_once(path: str, build) -> bool:
+    """Call build(), which writes `path`, unless `path` exists. Two trainings started side by side share the
+    perception modules and SSI caches: the second waits on a lock file beside `path` while the first builds it,
+    then reuses it, instead of spending the same minutes again. Returns whether this process built it."""
+    if os.path.exists(path):   # built already: no lock file to create, so a read-only perception folder still serves
+        return False
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path + ".lock", "a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"waiting for another process to build {path}", flush=True)
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        if os.path.exists(path):
+            return False
+        build()
+        return True
+
+
+def load_file(path: str, what: str = "file"):
+    if not os.path.exists(path):
+        raise ValueError(f"{what} {path} does not exist")
+    try:
+        return torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as e:  # truncated, foreign, or a pickle that would need code execution
+        raise ValueError(f"{what} {path} cannot be read as a weights-only torch file "
+                         f"({type(e).__name__}: {str(e).splitlines()[0][:120]})") from None
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
+                             cwd=os.path.dirname(os.path.abspath(__file__)))
+        return out.stdout.strip() or "nogit"
+    except (OSError, subprocess.SubprocessError):
+        return "nogit"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Logging: log.jsonl (one JSON object a line) and a loss-curve PNG drawn with OpenCV.
+
+class RunLog:
+    def __init__(self, path: str):
+        self.path = path
+
+    def write(self, **row) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"time": round(time.time(), 2), **row}) + "\n")
+
+    def rows(self) -> list[dict]:
+        if not os.path.exists(self.path):
+            return []
+        with open(self.path) as f:
+            return [json.loads(line) for line in f if line.strip()]
+
+
+def plot_losses(log: RunLog, path: str) -> None:
+    import cv2
+    curves: dict[str, list[tuple[int, float]]] = {}
+    for r in log.rows():
+        if "loss" in r and "stage" in r:
+            curves.setdefault(r["stage"], []).append((r["step"], r["loss"]))
+    if not curves:
+        return
+    pw, ph = 320, 200
+    img = torch.full((ph * len(curves), pw, 3), 255, dtype=torch.uint8).numpy()
+    for k, (stage, pts) in enumerate(curves.items()):
+        steps = torch.tensor([p[0] for p in pts], dtype=torch.float32)
+        ys = torch.tensor([p[1] for p in pts], dtype=torch.float32).clamp_min(1e-8).log10()
+        x = 30 + (steps - steps.min()) / (steps.max() - steps.min()).clamp_min(1) * (pw - 40)
+        y = ph * k + 20 + (ys.max() - ys) / (ys.max() - ys.min()).clamp_min(1e-6) * (ph - 40)
+        line = torch.stack([x, y], 1).round().int().numpy().reshape(-1, 1, 2)
+        cv2.polylines(img, [line], False, (40, 90, 200), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{stage}: log10 loss {ys.max():.2f} .. {ys.min():.2f}", (30, ph * k + 14),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".png", img)
+    atomic_write_bytes(buf.tobytes(), path)
+
+
+def plot_success(log: RunLog, path: str) -> None:
+    """The learning curve's points (log rows of stage "curve") as success (0-100%) against planner steps."""
+    import cv2
+    pts = [(r["step"], r["success"]) for r in log.rows() if r.get("stage") == "curve"]
+    if not pts:
+        return
+    pw, ph, x0, y0 = 360, 220, 40, 20
+    img = torch.full((ph, pw, 3), 255, dtype=torch.uint8).numpy()
+    last = max(p[0] for p in pts)
+    xy = [(x0 + round(s / last * (pw - x0 - 15)), ph - y0 - round(v * (ph - 2 * y0))) for s, v in pts]
+    for v in (0.0, 0.5, 1.0):
+        y = ph - y0 - round(v * (ph - 2 * y0))
+        cv2.line(img, (x0, y), (pw - 15, y), (220, 220, 220), 1)
+        cv2.putText(img, f"{100 * v:.0f}%", (4, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.polylines(img, [torch.tensor(xy).numpy().reshape(-1, 1, 2)], False, (40, 90, 200), 1, cv2.LINE_AA)
+    for p in xy:
+        cv2.circle(img, p, 2, (40, 90, 200), -1)
+    cv2.putText(img, f"success on held-out states, steps 0..{last}", (x0, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                (0, 0, 0), 1, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".png", img)
+    atomic_write_bytes(buf.tobytes(), path)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Demonstrations.
+
+def task_indices(suite: str, tasks: int | None) -> list[int]:
+    n = len(sim.SUITES[suite])
+    if tasks is not None and tasks > n:
+        raise ValueError(f"--tasks {tasks} is more than the {n} tasks of suite {suite!r}")
+    return list(range(tasks or n))
+
+
+def collect(suite: str, robot: str, tasks: list[int], episodes: int, out: str, labels: bool = False,
+            seed: int = 0, image_size: int = 128) -> tuple[int, int]:
+    """Records `episodes` expert rollouts per task into `out`, one file per successful one; returns (kept, tried).
+
+    Files already there are kept (an interrupted collection resumes), and count as kept.
+    """
+    from tqdm import tqdm
+    os.makedirs(out, exist_ok=True)
+    kept = tried = 0
+    bar = tqdm(total=len(tasks) * episodes, desc=f"collect {suite}/{robot}", unit="ep")
+    for k in tasks:
+        name = sim.SUITES[suite][k].name
+        env = None
+        for i in range(episodes):
+            s = demo_seed(k, i, seed)
+            path = os.path.join(out, f"{name}-{s}.pt")
+            tried += 1
+            if os.path.exists(path):
+                kept += 1
+            else:
+                env = env or sim.make_env(suite, k, robot=robot, image_size=image_size, seed=s)
+                ep = sim.record_episode(env, s, labels=labels)
+                if ep["success"]:
+                    atomic_save(ep, path)
+                    kept += 1
+            bar.update(1)
+            bar.set_postfix(kept=f"{kept}/{tried}")
+        if env is not None:
+            env.close()
+    bar.close()
+    return kept, tried
+
+
+def demo_files(folder: str, suite: str, tasks: list[int], per_task: int, skip: int = 0) -> list[tuple[str, int]]:
+    """(path, task) of kept demonstrations skip … skip+per_task−1 of each task, in seed order."""
+    out = []
+    for k in tasks:
+        name = sim.SUITES[suite][k].name
+        files = sorted((f for f in os.listdir(folder) if f.startswith(name + "-") and f.endswith(".pt")),
+                       key=lambda f: int(f[len(name) + 1:-3])) if os.path.isdir(folder) else []
+        if len(files) < skip + per_task:
+            raise ValueError(f"{folder} holds {len(files)} demonstrations of task {name!r}, {skip + per_task} "
+                             f"needed; run: python ssi.py collect --suite {suite} --labels --episodes {skip + per_task}")
+        out += [(os.path.join(folder, f), k) for f in files[skip:skip + per_task]]
+    return out
+
+
+def load_labelled(path: str) -> dict:
+    ep = load_file(path, "episode")
+    if "labels" not in ep:
+        raise ValueError(f"episode {path} has no privileged labels; perception training needs episodes recorded "
+                         f"with: python ssi.py collect --labels")
+    return ep
+
+
+def cmd_collect(a) -> int:
+    out = a.out or os.path.join("data", f"{a.suite}_{a.robot}")
+    kept, tried = collect(a.suite, a.robot, task_indices(a.suite, a.tasks), a.episodes, out, a.labels, a.seed,
+                          a.image_size)
+    size = sum(os.path.getsize(os.path.join(out, f)) for f in os.listdir(out) if f.endswith(".pt"))
+    print(f"{out}: {size / 2 ** 20:.1f} MiB")
+    print(f"expert success: {kept}/{tried}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# `train`: collect → depth → layout → motion → planner. Perception is trained once per suite, robot, preset, task
+# set and demonstration files (it never sees actions, so every planner variant and seed shares it) under
+# runs/_perception/, and copied into each run folder.
+
+CACHE_VERSION = 2   # a cache of another version is rebuilt, not misread
+PERCEPTION_FIELDS = ("suite", "robot", "preset", "perception_demos", "depth_steps", "layout_steps", "motion_steps",
+                     "perception_batch", "frame_stride", "motion_stride", "motion_size", "text_backend")
+
+
+def files_key(files: list[tuple[str, int]]) -> str:
+    """The episode files' names and sizes, hashed: re-collected demonstrations get new perception weights and SSI
+    caches instead of silently reusing those made from the old ones."""
+    names = [(os.path.basename(p), os.path.getsize(p)) for p, _ in files]
+    return hashlib.sha1(json.dumps(names).encode()).hexdigest()[:10]
+
+
+def perception_dir(tc: TrainConfig, tasks: list[int], data: str) -> str:
+    """One folder per perception setting: what it was trained from and how (a hash of those fields and files)."""
+    try:
+        files = demo_files(data, tc.suite, tasks, tc.perception_demos)
+    except ValueError:    # a planner of RGB only (dp) may run on fewer episodes than perception needs
+        files = []
+    key = json.dumps([getattr(tc, f) for f in PERCEPTION_FIELDS] + [len(tasks), files_key(files)])
+    return os.path.join("runs", "_perception", f"{tc.suite}-{tc.robot}-{hashlib.sha1(key.encode()).hexdigest()[:10]}")
+
+
+def held_out(tc: TrainConfig) -> int:
+    return max(0, min(tc.held_out, tc.perception_demos - 1))
+
+
+def run_perception_stage(stage: str, tc: TrainConfig, cfgs: dict, data: str, tasks: list[int], device) -> None:
+    pdir = perception_dir(tc, tasks, data)
+    path = os.path.join(pdir, f"{stage}.pt")
+    if not build_once(path, lambda: train_perception_stage(stage, tc, cfgs, data, tasks, device, path)):
+        print(f"{stage}: reusing {path}")
+
+
+def train_perception_stage(stage: str, tc: TrainConfig, cfgs: dict, data: str, tasks: list[int], device,
+                           path: str) -> None:
+    log = RunLog(os.path.join(os.path.dirname(path), "log.jsonl"))
+    n_test = held_out(tc)
+    train_files = demo_files(data, tc.suite, tasks, tc.perception_demos - n_test)
+    test_files = demo_files(data, tc.suite, tasks, n_test, skip=tc.perception_demos - n_test) if n_test else \
+        train_files
+    t0 = time.time()
+    if stage in ("depth", "layout"):
+        train, test = frame_set(train_files, tc.frame_stride), frame_set(test_files, tc.frame_stride)
+        fn = train_depth if stage == "depth" else train_layout
+        model, figures = fn(tc, cfgs[stage], train, test, device, log)
+    else:
+        train, test = track_windows(train_files, tc), track_windows(test_files, tc)
+        model, figures = train_motion(tc, cfgs["motion"], train, test, device, log)
+        figures["sampling"] = sampling_figures(test_files, tc)
+    figures["train_s"] = round(time.time() - t0, 1)
+    print(f"{stage}: {json.dumps(figures)}")
+    log.write(stage=stage, figures=figures)
+    save_module(model.cpu(), cfgs[stage], path)
+
+
+def load_perception(run: str, cfgs: dict, tc: TrainConfig, sampling: str, device) -> PerceptionComposer:
+    nets = [load_module(cls, cfgs[name], os.path.join(run, f"{name}.pt"))
+            for name, cls in (("depth", depth.DepthNet), ("layout", layout.Localiser), ("motion", motion.TrackTransformer))]
+    return PerceptionComposer(*nets, n_points=cfgs["planner"].n_points, sampling=sampling,
+                              boxes_per_phrase=tc.boxes_per_phrase, text_backend=tc.text_backend).to(device)
+
+
+def train_config(a) -> tuple[TrainConfig, dict]:
+    """`train`'s flags → the run's TrainConfig and module configs (all stored in its config.json)."""
+    tc = TrainConfig(suite=a.suite, robot=a.robot, tasks=a.tasks, demos=a.demos, variant=a.variant,
+                     preset=a.preset, seed=a.seed, actions=a.actions)
+    for field in ("steps", "batch", "perception_demos", "curve_every", "curve_episodes"):
+        if getattr(a, field):
+            setattr(tc, field, getattr(a, field))
+    if a.perception_steps:
+        tc.depth_steps = tc.layout_steps = tc.motion_steps = a.perception_steps
+    if a.shift is not None:
+        tc.shift = a.shift / 128
+    if a.state_shift is not None:
+        tc.state_shift = a.state_shift
+    cfgs = module_configs(tc)
+    shape = {k: v for k, v in (("down_dims", a.unet), ("grid", a.grid)) if v}
+    if shape:
+        cfgs["planner"] = planner.PlannerConfig(**{**asdict(cfgs["planner"]), **shape})
+    return tc, cfgs
+
+
+def cmd_train(a) -> int:
+    import shutil
+    run = a.out or os.path.join("runs", f"{a.suite}-{a.variant}-{a.seed}")
+    if a.resume:
+        tc, cfgs = load_config(run)
+        tc.steps = a.steps or tc.steps
+    else:
+        if os.path.exists(os.path.join(run, "config.json")) and a.stage in ("all", "planner"):
+            raise ValueError(f"run folder {run} exists: pass --resume to continue it, or --out for a new run")
+        tc, cfgs = train_config(a)
+    device = torch.device(a.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device is available here; valid: cpu")
+    rank, world = distributed()
+    tasks = task_indices(tc.suite, tc.tasks)
+    data = os.path.join(a.data, f"{tc.suite}_{tc.robot}")
+    stages = ["collect", "depth", "layout", "motion", "planner"] if a.stage == "all" else [a.stage]
+    if a.stage == "all" and not reads_ssi(cfgs["planner"]):
+        stages = ["collect", "planner"]   # dp reads RGB + proprio, state no image: no perception to train for them
+    if tc.variant == "replay":
+        stages = [s for s in stages if s == "collect"] + ["replay"]
+    t_start = time.time()
+    if rank == 0:
+        os.makedirs(run, exist_ok=True)
+        save_config(run, tc, cfgs, a.resume)
+        for stage in stages:
+            if stage == "collect":
+                kept, tried = collect(tc.suite, tc.robot, tasks, max(tc.perception_demos, tc.demos), data,
+                                      labels=True)
+                print(f"expert success: {kept}/{tried}")
+            elif stage in ("depth", "layout", "motion"):
+                run_perception_stage(stage, tc, cfgs, data, tasks, device)
+            elif stage == "replay":   # the run keeps what it replays: each demonstration's seed and actions
+                eps = [load_file(path, "episode") for path, _ in demo_files(data, tc.suite, tasks, tc.demos)]
+                atomic_save({t.name: [(e["seed"], e["actions"]) for e in eps if e["task"] == t.name]
+                             for t in (sim.SUITES[tc.suite][k] for k in tasks)}, os.path.join(run, "replay.pt"))
+        if "planner" in stages and reads_ssi(cfgs["planner"]):
+            pdir = perception_dir(tc, tasks, data)
+            for name in ("depth", "layout", "motion"):
+                src = os.path.join(pdir, f"{name}.pt")
+                if not os.path.exists(src):
+                    raise ValueError(f"{src} is missing: train it first with --stage {name}")
+                dst = os.path.join(run, f"{name}.pt")
+                tmp = tmp_name(dst)
+                shutil.copyfile(src, tmp)
+                os.replace(tmp, dst)
+    barrier()
+    if "planner" in stages:
+        pcfg = cfgs["planner"]
+        ssi_on = reads_ssi(pcfg)
+        files = demo_files(data, tc.suite, tasks, tc.demos)
+        reads = sampling_of(tc.variant) if ssi_on else "state" if pcfg.state_dim else "rgb"
+        cache_path = os.path.join(perception_dir(tc, tasks, data), f"ssi{CACHE_VERSION}-{reads}"
+                                  f"-d{tc.demos}-s{tc.seed}-{pcfg.image_size}-{files_key(files)}.pt")
+        def build_cache():
+            composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if ssi_on else None
+            atomic_save(build_ssi_cache(composer, files, tc.suite, pcfg, device, tc.seed, tc.text_backend),
+                        cache_path)
+        if rank == 0:
+            build_once(cache_path, build_cache)
+        barrier()
+        cache = load_file(cache_path, "SSI cache")
+        if tc.actions == "target":   # the cache keeps the recorded deltas: every variant and seed shares it
+            cache["actions"] = target_actions(cache["actions"], cache["proprio"])
+        log = RunLog(os.path.join(run, "log.jsonl"))
+        curve = tc.curve_every and rank == 0
+        composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if curve and ssi_on else None
+        train_planner(tc, pcfg, cache, run, device, log, a.resume, composer)
+        if rank == 0:
+            plot_losses(log, os.path.join(run, "loss.png"))
+            plot_success(log, os.path.join(run, "success.png"))
+            log.write(stage="train", wall_s=round(time.time() - t_start, 1))
+            print(f"trained {run} in {time.time() - t_start:.0f} s; evaluate with: python ssi.py eval --run {run}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# `eval`: the success table, the run's eval files, LeRobot's eval_info.json and the result file.
 
 def _run_commit(run: str) -> str:
     with open(os.path.join(run, "config.json")) as f:
@@ -1431,28 +1493,44 @@ def rollout_stderr(p: float, n: int) -> float:
 def cmd_eval(a) -> int:
     if not os.path.isdir(a.run):
         raise ValueError(f"--run {a.run}: no such run folder (runs are made by python ssi.py train)")
-    result = evaluate(a.run, a.episodes, a.seed, torch.device(a.device), a.video, a.sampler, a.action_steps)
+    result = evaluate(a.run, a.episodes, a.seed, torch.device(a.device), a.video, a.sampler, a.action_steps,
+                      a.batch)
     print(success_table(result))
-    # another sampler's or action steps': its own file
-    base = os.path.join(a.run, f"eval-{a.seed}{eval_tags(result)}")
+    tc, cfgs = load_config(a.run)
+    st, own = result["setting"], result_setting(tc, cfgs["planner"])
+    # another sampler's or action steps' than the run's own: its own file (compare reads eval-<seed>.json)
+    tags = "".join(f"-{v}" if k == "sampler" else f"-a{v}" for k, v in st.items()
+                   if k in ("sampler", "action_steps") and v != own[k])
+    base = os.path.join(a.run, f"eval-{a.seed}{tags}")
     atomic_write_text(json.dumps(result, indent=1) + "\n", base + ".json")
     atomic_write_text("task,success\n" + "".join(f"{k},{v}\n" for k, v in result["tasks"].items()), base + ".csv")
-    print(f"wrote {base}.json, {base}.csv and {write_result(result, a.results)}")
+    info = os.path.join(a.run, "eval_info.json")
+    atomic_write_text(json.dumps(eval_info(result), indent=1) + "\n", info)
+    print(f"wrote {base}.json, {base}.csv, {info} and {write_result(result, a.results)}")
     return 0
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Results: one JSON per (suite, variant, training seed, evaluation seed, setting, commit) under results/; tables are
-# built from these files only, so the protocol can be completed over several sittings and every cell says how many
-# training seeds and rollouts it holds.
-# The setting (tasks, demos, planner steps, preset, robot, sampler, U-Net, token grid, actions executed per chunk,
-# perception budgets, action space) keys both the file name and the table row: budgets and architectures never mix,
-# nor a few tasks' mean with a suite's.
+def eval_info(result: dict) -> dict:
+    """The evaluation in LeRobot's eval_info.json schema (per_task, per_group, overall), so tools that read
+    LeRobot evaluations read this one."""
+    suite, names = result["setting"]["suite"], [t.name for t in sim.SUITES[result["setting"]["suite"]]]
+    per_task = [{"task_group": suite, "task_id": names.index(name),
+                 "metrics": {"successes": [c == "1" for c in won]}} for name, won in result["rollouts"].items()]
+    n = sum(len(t["metrics"]["successes"]) for t in per_task)
+    pc = 100 * sum(sum(t["metrics"]["successes"]) for t in per_task) / n
+    return {"per_task": per_task, "per_group": {suite: {"pc_success": pc, "n_episodes": n}},
+            "overall": {"pc_success": pc, "n_episodes": n, "eval_s": result["wall_s"],
+                        "eval_ep_s": round(result["wall_s"] / n, 3)}}
 
-RESULT_SETTING = ("tasks", "demos", "steps", "preset", "robot", "sampler", "unet", "grid", "action_steps", "perception",
-                  "actions", "shift")
-PRESET_FIELDS = ("unet", "grid", "action_steps")   # what a result lacking them had: its preset's
-BEFORE_FIELDS = {"sampler": "ddim16", "action_steps": 8}   # what results lacking them ran, unlike today's defaults
+
+# ---------------------------------------------------------------------------------------------------------------
+# Results: one JSON per (setting, training seed, evaluation seed) under results/. A result stores its whole setting
+# — what was trained and how it was evaluated — and is named by the setting's hash, so results of different settings
+# never share a file and a changed default renames nothing. Tables are built from these files only: the protocol
+# can be completed over several sittings, and every cell says how many training seeds and rollouts it holds.
+
+SETTING = ("suite", "variant", "robot", "tasks", "demos", "steps", "batch", "preset", "actions", "unet", "grid",
+           "shift", "state_shift", "sampler", "action_steps", "perception")   # a table row's tags read in this order
 
 
 def unet_name(down_dims) -> str:
@@ -1460,78 +1538,39 @@ def unet_name(down_dims) -> str:
     return "-".join(map(str, down_dims))
 
 
-def preset_fields(preset: str) -> dict:
-    """The preset's U-Net, token grid and actions executed per chunk, as results record them."""
-    pc = preset_planner(preset)
-    return {"unet": unet_name(pc.down_dims), "grid": pc.grid, "action_steps": pc.n_action_steps}
-
-
 def perception_name(tc: TrainConfig) -> str:
     """The perception training budgets the variant's planner read, e.g. 'depth500-layout750-motion7000'; 'none'
-    for one that reads no SSI (dp)."""
+    for one that reads no SSI (dp, state, replay)."""
     if not reads_ssi(module_configs(tc)["planner"]):
         return "none"
     return f"depth{tc.depth_steps}-layout{tc.layout_steps}-motion{tc.motion_steps}"
 
 
-def result_setting(result: dict, before: dict = BEFORE_FIELDS) -> dict:
-    """The result's setting; for the fields it lacks, what `before` says earlier code ran, else TrainConfig's
-    defaults (its preset's U-Net, token grid and actions per chunk, its variant's perception)."""
-    tc = TrainConfig(**{k: result[k] for k in ("suite", "variant") if k in result})
-    st = {k: result.get(k, before.get(k, getattr(tc, k))) for k in RESULT_SETTING
-          if k not in ("tasks", "perception", *PRESET_FIELDS)}
-    preset = preset_fields(st["preset"])
-    return {"tasks": result.get("n_tasks", len(result.get("tasks") or sim.SUITES[tc.suite])), **st,
-            **{k: result.get(k, before.get(k, preset[k])) for k in PRESET_FIELDS},
-            "perception": result.get("perception", perception_name(tc))}
+def result_setting(tc: TrainConfig, pcfg, sampler: str | None = None, action_steps: int | None = None) -> dict:
+    """The setting of a run evaluated with `sampler` and `action_steps` (default: the run's own)."""
+    st = {"suite": tc.suite, "variant": tc.variant, "robot": tc.robot, "tasks": len(task_indices(tc.suite, tc.tasks)),
+          "demos": tc.demos, "steps": tc.steps, "batch": tc.batch, "preset": tc.preset, "actions": tc.actions,
+          "unet": unet_name(pcfg.down_dims), "grid": pcfg.grid, "shift": tc.shift, "state_shift": tc.state_shift,
+          "sampler": sampler or tc.sampler, "action_steps": action_steps or pcfg.n_action_steps,
+          "perception": perception_name(tc)}
+    return {k: st[k] for k in SETTING}
 
 
-def default_setting(result: dict) -> dict:
-    """The setting of a result of the same suite and variant on TrainConfig's defaults, the U-Net, grid and actions
-    per chunk its own preset's (a paper-preset result differs in its preset, not also in what comes with it)."""
-    default = result_setting({k: result[k] for k in ("suite", "variant") if k in result}, before={})
-    return {**default, **preset_fields(result.get("preset", default["preset"]))}
+def default_setting(suite: str, variant: str, preset: str = "cpu") -> dict:
+    """What `train` and `eval` run for a suite, variant and preset when given no other flag."""
+    tc = TrainConfig(suite=suite, variant=variant, preset=preset)
+    return result_setting(tc, module_configs(tc)["planner"])
 
 
-def setting_tags(result: dict) -> dict[str, str]:
-    """What sets a result apart from the defaults, by field, e.g. {'steps': '10000 steps', 'unet': '32-64-128 unet',
-    'grid': '8×8 grid', 'action_steps': '4 actions per chunk'}."""
-    st, default = result_setting(result), default_setting(result)
-    name = {"grid": lambda v: f"{v}×{v} grid", "action_steps": lambda v: f"{v} actions per chunk",
-            "shift": lambda v: f"{128 * v:g} px image shift"}
-    return {k: name.get(k, lambda v: f"{v} {k}")(v) for k, v in st.items() if v != default[k]}
-
-
-def eval_tags(result: dict) -> str:
-    """'' for the default sampler and actions executed per chunk (file names of earlier results stay valid), else
-    e.g. '-ddim16', '-a8' or '-ddpm100-a4': the suffix of both the run's eval files and the result's file."""
-    st, default = result_setting(result), default_setting(result)
-    sampler = "" if st["sampler"] == default["sampler"] else f"-{st['sampler']}"
-    steps = "" if st["action_steps"] == default["action_steps"] else f"-a{st['action_steps']}"
-    return sampler + steps
-
-
-def cell_name(result: dict) -> str:
-    """The result's cell — suite, variant, training seed and what sets its setting apart — as one name: its result
-    file's name without the commit, and the protocol's run folder."""
-    st, default = result_setting(result), default_setting(result)
-    unet = "" if st["unet"] == default["unet"] else f"-u{st['unet']}"
-    grid = "" if st["grid"] == default["grid"] else f"-g{st['grid']}"
-    budgets = st["perception"] != default["perception"]
-    tasks = "" if st["tasks"] == default["tasks"] else f"-t{st['tasks']}"
-    actions = "" if st["actions"] == default["actions"] else f"-{st['actions']}"
-    shift = "" if st["shift"] == default["shift"] else f"-sh{128 * st['shift']:g}"
-    return (f"{result['suite']}-{result['variant']}-{result['seed']}{tasks}-d{st['demos']}-s{st['steps']}-"
-            f"{st['preset']}-{st['robot']}{unet}{grid}{'-p' + st['perception'] if budgets else ''}{actions}{shift}"
-            + eval_tags(result))
+def setting_key(setting: dict) -> str:
+    return hashlib.sha1(json.dumps(setting, sort_keys=True).encode()).hexdigest()[:8]
 
 
 def result_path(result: dict, folder: str = "results") -> str:
-    """The result's file: its cell, '-e<seed>' for an evaluation seed other than 0 (each evaluation seed its own
-    file, pooled by the table), then the commit that trained it."""
-    seed = result.get("eval_seed", 0)
-    return os.path.join(folder, f"{cell_name(result)}{f'-e{seed}' if seed else ''}-"
-                                f"{result.get('train_commit', result['commit'])}.json")
+    """<suite>-<variant>-<training seed>-e<evaluation seed>-<setting key>.json"""
+    st = result["setting"]
+    return os.path.join(folder, f"{st['suite']}-{st['variant']}-{result['seed']}-e{result['eval_seed']}-"
+                                f"{setting_key(st)}.json")
 
 
 def write_result(result: dict, folder: str = "results") -> str:
@@ -1540,51 +1579,94 @@ def write_result(result: dict, folder: str = "results") -> str:
     return path
 
 
-TABLE_ROWS = ("all", "today", "earlier")
+TAG_NAMES = {"tasks": lambda v: f"{v} task{'s' * (v != 1)}", "demos": "{} demos", "steps": "{} steps", "batch": "batch {}",
+             "preset": "{} preset", "robot": "{}", "unet": "{} unet", "grid": "{0}×{0} grid", "sampler": "{} sampler",
+             "action_steps": "{} actions per chunk", "actions": "{} actions"}
 
 
-def _pooled(evals: dict[int, tuple[float, int, dict, int]], task: str | None = None) -> float:
-    """One training seed's success in %, its evaluation seeds' (mean, rollouts, per-task, episodes) pooled by
-    rollouts: over the whole suite, or over one task's episodes."""
+def setting_tags(setting: dict) -> dict[str, str]:
+    """What sets a setting apart from its suite's and variant's defaults (those of its preset), by field, e.g.
+    {'steps': '10000 steps', 'grid': '8×8 grid'}."""
+    default = default_setting(setting["suite"], setting["variant"], setting["preset"])
+    name = {**TAG_NAMES, "shift": lambda v: f"{128 * v:g} px image shift",
+            "state_shift": lambda v: f"±{100 * v:g} cm state shift", "perception": lambda v: f"{v} perception"}
+    return {k: (name[k](v) if callable(name[k]) else name[k].format(v)) for k, v in setting.items()
+            if k not in ("suite", "variant") and v != default[k]}
+
+
+def load_results(folder: str = "results") -> list[dict]:
+    """Every result in `folder`, oldest first (by the time it records)."""
+    out = []
+    for f in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
+        if f.endswith(".json"):
+            r = load_json(os.path.join(folder, f))
+            if "setting" not in r:
+                raise ValueError(f"{folder}/{f} is not a result file (it has no setting); results are written by "
+                                 f"python ssi.py eval")
+            out.append(r)
+    return sorted(out, key=lambda r: r.get("finished", ""))
+
+
+def load_json(path: str) -> dict:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a readable JSON file ({type(e).__name__}: {e})") from None
+
+
+def _pooled(evals: dict[int, dict], task: str | None = None) -> float:
+    """One training seed's success in %, its evaluation seeds' results pooled by rollouts: over all its tasks, or
+    over one task's episodes."""
     if task is None:
-        return 100 * sum(p * c for p, c, _, _ in evals.values()) / sum(c for _, c, _, _ in evals.values())
-    return 100 * sum(ts[task] * eps for _, _, ts, eps in evals.values()) / sum(eps for *_, eps in evals.values())
+        return 100 * sum(r["mean"] * len(r["tasks"]) * r["episodes"] for r in evals.values()) / \
+            sum(len(r["tasks"]) * r["episodes"] for r in evals.values())
+    return 100 * sum(r["tasks"][task] * r["episodes"] for r in evals.values()) / sum(r["episodes"] for r in
+                                                                                     evals.values())
 
 
-def results_table(folder: str = "results", rows: str = "all", by_task: str | None = None) -> str:
-    """Success per (setting, variant) row and suite: mean ± sd over training seeds, each training seed's success
-    pooled over its evaluation seeds' rollouts. A setting other than the defaults gets its own rows; the perception
-    budgets an SSI planner read are named with its variant (dp reads none, and would otherwise never share a setting
-    with ssi). A training and evaluation seed evaluated twice counts once (its newest result, by the time it records:
-    a fresh clone gives every file the same mtime). rows="today" keeps the results evaluated as eval does today (its
-    default sampler and actions per chunk), "earlier" the others: stop 21's sampler lifted every planner re-evaluated
-    on the same weights (README), so the two read apart. by_task="<suite>" gives that suite's rows task by task
-    instead, each task's success pooled the same way: where a setting's planners differ, and where all of them fail."""
-    cells: dict[tuple[str, str, str], dict[int, dict[int, tuple[float, int, dict, int]]]] = {}
-    files = [f for f in os.listdir(folder) if f.endswith(".json")] if os.path.isdir(folder) else []
-    results = []
-    for f in files:
-        with open(os.path.join(folder, f)) as fh:
-            results.append((json.load(fh), os.path.getmtime(os.path.join(folder, f)), f))
-    for r, _, _ in sorted(results, key=lambda x: (x[0].get("finished", ""), x[1], x[2])):
-        if rows != "all" and bool(eval_tags(r)) != (rows == "earlier"):
-            continue
-        tags = setting_tags(r)
+def result_cells(results: list[dict]) -> dict[tuple[str, str, str], dict[int, dict[int, dict]]]:
+    """(row setting, row variant, suite) -> training seed -> evaluation seed -> result. A row is the tags that set
+    a setting apart from the defaults (setting_tags), the perception budgets an SSI planner read named with its
+    variant; a seed evaluated twice counts once (its newest result)."""
+    cells: dict = {}
+    for r in results:
+        st = r["setting"]
+        tags = setting_tags(st)
         perception = tags.pop("perception", None)
-        variant = r["variant"] + (f" ({perception})" if perception else "")
-        rollouts = r["episodes"] * result_setting(r)["tasks"]
-        cell = cells.setdefault((", ".join(tags.values()), variant, r["suite"]), {})
-        cell.setdefault(r.get("seed", 0), {})[r.get("eval_seed", 0)] = (r["mean"], rollouts, r.get("tasks") or {},
-                                                                       r["episodes"])
+        variant = st["variant"] + (f" ({perception})" if perception else "")
+        cells.setdefault((", ".join(tags.values()), variant, st["suite"]), {}).setdefault(r["seed"], {})[
+            r["eval_seed"]] = r
+    return cells
+
+
+def _row_order(keys) -> list:
+    order = {v: i for i, v in enumerate(VARIANTS)}
+    return sorted(keys, key=lambda k: (k[0] != "", k[0], order.get(k[1].split(" ")[0], len(order)), k[1]))
+
+
+PAPER = {"ssi": 80.4, "dp": 54.5, "atm": 65.7, "motion+depth": 76.9, "motion+layout": 77.1}   # LIBERO, four suites
+
+
+def cell_stats(evals: list[dict]) -> tuple[float, float, int, int]:
+    """(mean, sd over training seeds, training seeds, rollouts) of one cell's training seeds."""
+    xs = [_pooled(e) for e in evals]
+    m = sum(xs) / len(xs)
+    sd = (sum((x - m) ** 2 for x in xs) / max(1, len(xs) - 1)) ** 0.5
+    return m, sd, len(xs), sum(len(r["tasks"]) * r["episodes"] for e in evals for r in e.values())
+
+
+def results_table(folder: str = "results", by_task: str | None = None) -> str:
+    """Markdown: success per (setting, variant) row and suite, mean ± sd over training seeds, each training seed
+    pooled over its evaluation seeds' rollouts; the mean over the four suites where a row has all four, beside the
+    paper's LIBERO average. by_task="<suite>": that suite's rows task by task, each task pooled the same way."""
+    results = load_results(folder)
+    cells = result_cells(results)
     suites = [s for s in sim.SUITES if any(k[2] == s for k in cells) and by_task in (None, s)]
     if not suites:
-        if by_task and all(r["suite"] != by_task for r, _, _ in results):
-            return f"no {by_task} results in {folder}/ yet: run python ssi.py protocol --suite {by_task}"
-        return (f"no results in {folder}/ yet: run python ssi.py protocol" if not results else
-                f"none of the {len(results)} results in {folder}/ is evaluated as --rows {rows} asks: try --rows all")
-    order = {v: i for i, v in enumerate(VARIANTS)}
-    keys = sorted({k[:2] for k in cells if k[2] in suites},
-                  key=lambda k: (k[0] != "", k[0], order.get(k[1].split(" ")[0], len(order)), k[1]))
+        return f"no {by_task + ' ' if by_task else ''}results in {folder}/ yet: run python ssi.py protocol" + \
+            (f" --suite {by_task}" if by_task else "")
+    keys = _row_order({k[:2] for k in cells if k[2] in suites})
     if by_task:
         tasks = [t.name for t in sim.SUITES[by_task]]
         lines = ["| setting | variant | " + " | ".join(t.removeprefix(by_task + "_") for t in tasks) + " | mean |",
@@ -1593,29 +1675,106 @@ def results_table(folder: str = "results", rows: str = "all", by_task: str | Non
             evals = list(cells[(setting, v, by_task)].values())
             row = []
             for t in tasks + [None]:
-                xs = [_pooled(e, t) for e in evals if t is None or all(t in ts for _, _, ts, _ in e.values())]
+                xs = [_pooled(e, t) for e in evals if t is None or all(t in r["tasks"] for r in e.values())]
                 row.append(f"{sum(xs) / len(xs):.1f}" if xs else "—")
             lines.append(f"| {setting or 'defaults'} | {v} | " + " | ".join(row) + " |")
         return "\n".join(lines)
-    lines = ["| setting | variant | " + " | ".join(suites) + " |", "|---|---|" + "---|" * len(suites)]
+    four = len(suites) == len(sim.SUITES)
+    lines = ["| setting | variant | " + " | ".join(suites) + (" | mean | paper |" if four else " |"),
+             "|---|---|" + "---|" * (len(suites) + 2 * four)]
     for setting, v in keys:
-        row = []
+        row, means = [], []
         for s in suites:
             evals = list(cells.get((setting, v, s), {}).values())
             if not evals:
                 row.append("—")
                 continue
-            n = [sum(c for _, c, _, _ in e.values()) for e in evals]
-            xs = [_pooled(e) for e in evals]
-            m = sum(xs) / len(xs)
-            sd = (sum((x - m) ** 2 for x in xs) / max(1, len(xs) - 1)) ** 0.5
-            row.append(f"{m:.1f}{f' ± {sd:.1f}' if len(xs) > 1 else ''} (n={len(xs)}, {sum(n)} rollouts)")
+            m, sd, n, rollouts = cell_stats(evals)
+            means.append(m)
+            row.append(f"{m:.1f}{f' ± {sd:.1f}' if n > 1 else ''} (n={n}, {rollouts} rollouts)")
+        if four:
+            row.append(f"**{sum(means) / 4:.1f}**" if len(means) == 4 else "—")
+            row.append(f"{PAPER[v]:.1f}" if v in PAPER and len(means) == 4 else "—")
         lines.append(f"| {setting or 'defaults'} | {v} | " + " | ".join(row) + " |")
     return "\n".join(lines)
 
 
+def headline_row(cells: dict) -> str | None:
+    """The setting row where ssi and dp both have all four suites, with the most rollouts (None if none has)."""
+    def rollouts(setting):
+        return sum(cell_stats(list(cells[(setting, v, s)].values()))[3] for v in ("ssi", "dp") for s in sim.SUITES)
+    rows = [k[0] for k in cells if k[1] == "ssi" and all((k[0], v, s) in cells for v in ("ssi", "dp")
+                                                          for s in sim.SUITES)]
+    return max(sorted(set(rows)), key=rollouts) if rows else None
+
+
+def results_page(folder: str = "results") -> str:
+    """RESULTS.md: the table of every result, the headline comparison with the paper, and the spatial suite task
+    by task — all computed from folder/*.json."""
+    cells, name = result_cells(load_results(folder)), os.path.basename(os.path.normpath(folder))
+    if not cells:
+        return f"# Results\n\nNo results in {name}/ yet: run python ssi.py protocol.\n"
+    parts = ["# Results", "",
+             f"Generated by `python ssi.py table --markdown > RESULTS.md` from the {sum(len(e) for c in cells.values() for e in c.values())} "
+             f"files in `{name}/`; `python ssi.py table --chart {name}/suites.png` draws the chart. Home "
+             "simulator, 10 demonstrations per task unless a row says otherwise. A cell is success in %: the mean ± sd "
+             "over training seeds (n), each training seed pooled over its evaluation seeds' rollouts (20 per task "
+             "and seed in the paper's protocol). A row's setting names what differs from today's defaults "
+             "(`python ssi.py train` and `eval` with no other flag). The paper's column is its LIBERO average over "
+             "the four suites, beside this table's mean of the four.", ""]
+    head = headline_row(cells)
+    if head is not None:
+        m = {v: sum(cell_stats(list(cells[(head, v, s)].values()))[0] for s in sim.SUITES) / 4
+             for v in PAPER if all((head, v, s) in cells for s in sim.SUITES)}
+        parts += [f"![success per suite]({name}/suites.png)", "",
+                  f"Headline ({head or 'defaults'}): averaged over the four suites, "
+                  + ", ".join(f"{v} {x:.1f}%" for v, x in m.items()) + " — the paper: "
+                  + ", ".join(f"{v} {PAPER[v]:.1f}" for v in m) + ".", ""]
+    parts += ["## Every setting", "", results_table(folder), "",
+              "## Spatial, task by task", "", results_table(folder, by_task="spatial"), ""]
+    return "\n".join(parts)
+
+
+def draw_chart(folder: str, path: str) -> None:
+    """A bar chart of the headline row (headline_row): ssi and dp per suite and their mean beside the paper's."""
+    import cv2
+    cells = result_cells(load_results(folder))
+    head = headline_row(cells)
+    if head is None:
+        raise ValueError(f"no setting in {folder}/ has ssi and dp on all four suites yet: nothing to chart")
+    bars = {s: {v: cell_stats(list(cells[(head, v, s)].values()))[0] for v in ("ssi", "dp")} for s in sim.SUITES}
+    bars["mean"] = {v: sum(bars[s][v] for s in sim.SUITES) / 4 for v in ("ssi", "dp")}
+    bars["paper avg"] = {v: PAPER[v] for v in ("ssi", "dp")}
+    colour = {"ssi": (230, 140, 60), "dp": (120, 120, 120)}   # BGR
+    W, H, top, base = 120 * len(bars) + 60, 300, 40, 260
+    img = torch.full((H, W, 3), 255, dtype=torch.uint8).numpy()   # cv2 draws on an array (the boundary)
+    cv2.putText(img, f"success % ({head or 'defaults'})", (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    for y in range(0, 101, 25):
+        yy = base - int((base - top) * y / 100)
+        cv2.line(img, (40, yy), (W - 10, yy), (225, 225, 225), 1)
+        cv2.putText(img, str(y), (8, yy + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (90, 90, 90), 1)
+    for i, (group, vals) in enumerate(bars.items()):
+        x0 = 60 + 120 * i
+        for j, (v, x) in enumerate(vals.items()):
+            xa, h = x0 + 42 * j, int((base - top) * x / 100)
+            cv2.rectangle(img, (xa, base - h), (xa + 36, base), colour[v], -1)
+            cv2.putText(img, f"{x:.0f}", (xa + 4, base - h - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1)
+        cv2.putText(img, group, (x0 + 10, base + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    for j, v in enumerate(colour):
+        cv2.rectangle(img, (W - 150 + 70 * j, 10), (W - 138 + 70 * j, 22), colour[v], -1)
+        cv2.putText(img, v, (W - 134 + 70 * j, 21), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    ok, png = cv2.imencode(".png", img)
+    atomic_write_bytes(png.tobytes(), path)
+
+
 def cmd_table(a) -> int:
-    print(results_table(a.results, a.rows, a.by_task))
+    if a.chart:
+        draw_chart(a.results, a.chart)
+        print(f"wrote {a.chart}")
+    elif a.markdown:
+        print(results_page(a.results), end="")
+    else:
+        print(results_table(a.results, a.by_task))
     return 0
 
 
@@ -1624,33 +1783,29 @@ def cmd_table(a) -> int:
 # rollout. Pairing removes the initial states' own difficulty from the difference's error: the unpaired error of
 # a 2–3-point gap at 600 rollouts each (~2.7 points) is as large as the gaps the paper's ablations report.
 
-def cell_files(path: str) -> list[str]:
-    """A result file and its cell's other evaluation seeds beside it, trained by the same commit (result_path names
-    them apart by '-e<seed>' alone), so a fresh clone pairs whole cells from results/ without their run folders.
-    Any other JSON file (a run folder's eval-<seed>.json) stands alone."""
-    with open(path) as fh:
-        r = json.load(fh)
-    folder, name = os.path.split(path)
-    if not {"suite", "variant", "seed", "commit"} <= r.keys() or name != os.path.basename(result_path(r)):
-        return [path]
-    pattern = re.escape(cell_name(r)) + r"(-e\d+)?-" + re.escape(r.get("train_commit", r["commit"])) + r"\.json"
-    return sorted(os.path.join(folder, f) for f in os.listdir(folder or ".") if re.fullmatch(pattern, f))
-
-
 def evaluations(path: str) -> dict[int, dict]:
-    """The evaluations at `path` by evaluation seed: a run folder's eval-<seed>.json (eval's default sampler and
-    actions per chunk), one eval JSON file, or a result file with its cell's other evaluation seeds (cell_files)."""
+    """The evaluations at `path` by evaluation seed: a run folder's eval-<seed>.json (the run's own sampler and
+    actions per chunk), one eval JSON file, or a result file with its cell's other evaluation seeds beside it
+    (results/ alone pairs whole cells on a fresh clone)."""
     if os.path.isdir(path):
         files = [os.path.join(path, f) for f in sorted(os.listdir(path)) if re.fullmatch(r"eval-\d+\.json", f)]
     elif os.path.isfile(path) and path.endswith(".json"):
-        files = cell_files(path)
+        files = [path]
+        r = load_json(path)
+        folder, name = os.path.split(path)
+        if "setting" in r and name == os.path.basename(result_path(r)):
+            st = r["setting"]
+            pattern = re.escape(f"{st['suite']}-{st['variant']}-{r['seed']}-e") + r"\d+" + re.escape(
+                f"-{setting_key(st)}.json")
+            files = sorted(os.path.join(folder, f) for f in os.listdir(folder or ".") if re.fullmatch(pattern, f))
     else:
         raise ValueError(f"{path}: neither a run folder nor an eval JSON file (runs are made by python ssi.py train)")
     out = {}
     for f in files:
-        with open(f) as fh:
-            r = json.load(fh)
-        out[r.get("eval_seed", 0)] = r
+        r = load_json(f)
+        if "setting" not in r or "rollouts" not in r:
+            raise ValueError(f"{f}: not an evaluation written by python ssi.py eval")
+        out[r["eval_seed"]] = r
     return out
 
 
@@ -1674,13 +1829,7 @@ def paired_difference(a: dict, b: dict) -> dict:
 def compare_table(path_a: str, path_b: str) -> str:
     """Markdown: A against B per shared evaluation seed and over all their rollouts (paired_difference)."""
     ea, eb = evaluations(path_a), evaluations(path_b)
-    for path, e in ((path_a, ea), (path_b, eb)):
-        old = sorted(s for s, r in e.items() if "rollouts" not in r)
-        if old:
-            named = f"seeds {', '.join(map(str, old))}" if len(old) > 1 else f"seed {old[0]}"
-            raise ValueError(f"{path}: no per-rollout outcomes for evaluation {named} (evaluated before eval kept "
-                             f"them): evaluate again with python ssi.py eval --seed S")
-    suites = {r["suite"] for r in (*ea.values(), *eb.values())}
+    suites = {r["setting"]["suite"] for r in (*ea.values(), *eb.values())}
     if len(suites) > 1:
         raise ValueError(f"{path_a} and {path_b} are evaluated on different suites {sorted(suites)}: "
                          f"their initial states differ")
@@ -1689,8 +1838,8 @@ def compare_table(path_a: str, path_b: str) -> str:
         raise ValueError(f"{path_a} (evaluation seeds {sorted(ea)}) and {path_b} ({sorted(eb)}) share no "
                          f"evaluation seed: run python ssi.py eval --seed S on both")
     ra, rb = ea[seeds[0]], eb[seeds[0]]
-    lines = [f"A: {path_a} ({ra['variant']}, training seed {ra['seed']}); "
-             f"B: {path_b} ({rb['variant']}, training seed {rb['seed']})", "",
+    lines = [f"A: {path_a} ({ra['setting']['variant']}, training seed {ra['seed']}); "
+             f"B: {path_b} ({rb['setting']['variant']}, training seed {rb['seed']})", "",
              "| evaluation seed | rollouts | A | B | A − B | paired s.e. | unpaired s.e. | won by A only / B only |",
              "|---|---|---|---|---|---|---|---|"]
     pooled = [{"rollouts": {f"{s}/{t}": w for s in seeds for t, w in e[s]["rollouts"].items()}} for e in (ea, eb)]
@@ -1709,35 +1858,28 @@ def cmd_compare(a) -> int:
 
 # ---------------------------------------------------------------------------------------------------------------
 # `protocol`: the paper's protocol (10 demos per task, 3 training seeds, 20 rollouts per task) for a set of variants.
-# Each cell is a train + eval that leaves results/<suite>-<variant>-<seed>-<commit>.json; finished cells are skipped,
-# an unfinished run is resumed, so the protocol can be completed over several sittings.
+# Each cell is a train + eval that leaves results/<suite>-<variant>-<seed>-e0-<setting key>.json; finished cells are
+# skipped, an unfinished run is resumed, so the protocol can be completed over several sittings.
 
 def cmd_protocol(a) -> int:
-    commit, preset = git_commit(), preset_fields(a.preset)
     for variant in a.variants:
         for seed in a.seeds:
-            # the result its eval will write: with today's sampler and actions per chunk (a cell without them
-            # would read as BEFORE_FIELDS, another cell)
-            cell = {"suite": a.suite, "variant": variant, "seed": seed, "demos": a.demos,
-                    "steps": a.steps or TrainConfig().steps, "preset": a.preset, "robot": a.robot, "commit": commit,
-                    "unet": unet_name(a.unet) if a.unet else preset["unet"],
-                    "grid": a.grid or preset["grid"], "action_steps": preset["action_steps"],
-                    "sampler": TrainConfig().sampler, "actions": a.actions,
-                    "n_tasks": len(task_indices(a.suite, a.tasks))}
-            if os.path.exists(result_path(cell)):
-                print(f"{a.suite} {variant} seed {seed}: measured already")
-                continue
-            run = os.path.join("runs", cell_name(cell))   # the cell's run, whichever commit trained it
             args = ["train", "--suite", a.suite, "--robot", a.robot, "--variant", variant, "--seed", str(seed),
-                    "--demos", str(a.demos), "--preset", a.preset, "--device", a.device, "--actions", a.actions,
-                    "--out", run]
+                    "--demos", str(a.demos), "--preset", a.preset, "--device", a.device, "--actions", a.actions]
             args += ["--steps", str(a.steps)] if a.steps else []
             args += ["--tasks", str(a.tasks)] if a.tasks else []
             args += ["--unet", unet_name(a.unet)] if a.unet else []
             args += ["--grid", str(a.grid)] if a.grid else []
+            tc, cfgs = train_config(build_parser().parse_args(args))
+            setting = result_setting(tc, cfgs["planner"])   # what its eval will write
+            if os.path.exists(result_path({"setting": setting, "seed": seed, "eval_seed": 0})):
+                print(f"{a.suite} {variant} seed {seed}: measured already")
+                continue
+            run = os.path.join("runs", f"{a.suite}-{variant}-{seed}-{setting_key(setting)}")
             if os.path.exists(os.path.join(run, "config.json")):
                 args = ["train", "--out", run, "--resume", "--device", a.device]
-                args += ["--steps", str(a.steps)] if a.steps else []
+            else:
+                args += ["--out", run]
             t0 = time.time()
             if main(args) or main(["eval", "--run", run, "--episodes", str(a.episodes), "--device", a.device]):
                 return 2
@@ -1750,9 +1892,8 @@ def cmd_protocol(a) -> int:
 # `bench`: every module's speed and one action chunk end to end, the last line a JSON object.
 
 def machine() -> str:
-    """The CPU, cores, the vector kernels torch dispatches to and the torch build the figures were measured on: the
-    same code measured 44.1, 33.2 and 19.8 ms per DDIM-16 chunk on three 2-core machines of this project: two AMD
-    EPYCs whose model names read alike (the first with AVX2 kernels) and an Intel Xeon with AVX-512 and AMX."""
+    """The CPU, cores, the vector kernels torch dispatches to and the torch build the figures were measured on:
+    machines whose model names read alike can differ ~2× in speed by their vector kernels alone."""
     try:
         with open("/proc/cpuinfo") as f:
             cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
@@ -1764,10 +1905,10 @@ def machine() -> str:
 
 def cmd_bench(a) -> int:
     torch.set_num_threads(a.threads)
-    every = not (a.sim or a.planner or a.perception)
+    every = not (a.sim or a.planner or a.perception or a.eval)
     out = {"machine": machine(), "threads": a.threads}
     print(f"machine: {out['machine']}, {a.threads} threads")
-    if a.sim or every:
+    if a.sim or a.eval or every:
         r = sim.bench()
         print(f"sim: {r['sim_steps_per_s']:.0f} control steps/s with both cameras at 128², "
               f"{r['mj_steps_per_s']:.0f} mj_step/s")
@@ -1791,6 +1932,10 @@ def cmd_bench(a) -> int:
         out["motion_ms"] = motion.bench(cfgs["motion"], views=2, points=64, threads=a.threads)
         print(f"perception per 128² frame: depth {out['depth_ms']:.2f} ms, layout {out['layout_ms']:.2f} ms (one "
               f"phrase); motion {out['motion_ms']:.2f} ms for 2 views × 64 points")
+    if a.eval:
+        out["eval_steps_per_s"] = eval_steps_per_s(cfgs, a.batch)
+        print(f"eval: {out['eval_steps_per_s']:.0f} control steps/s over 20 rollouts, {a.batch} in lockstep "
+              f"({out['eval_steps_per_s'] / out['sim_steps_per_s']:.2f}× the simulator's own)")
     if every:
         out["ssi_chunk_ms"] = chunk_ms(cfgs, a.threads)
         print(f"one plan end to end (perception of the newest frame, 2 views, + DDIM-16): "
@@ -1821,6 +1966,26 @@ def chunk_ms(cfgs: dict, threads: int, repeats: int = 20) -> float:
         model.predict_action({k: torch.stack([s[k] for s in steps])[None] for k in steps[0]}, 16, "ddim")
         times.append(1000 * (time.perf_counter() - t0))
     return sorted(times[2:])[len(times[2:]) // 2]
+
+
+@torch.no_grad()
+def eval_steps_per_s(cfgs: dict, batch: int, episodes: int = 20) -> float:
+    """Control steps per second of `episodes` rollouts of the default variant on spatial task 0, `batch` in lockstep:
+    the default planner and perception at random weights (their cost does not depend on them), the default
+    sampler, both cameras at 128²."""
+    tc = TrainConfig()
+    composer = PerceptionComposer(depth.DepthNet(cfgs["depth"]), layout.Localiser(cfgs["layout"]),
+                                  motion.TrackTransformer(cfgs["motion"]), cfgs["planner"].n_points)
+    model = planner.DAP(cfgs["planner"]).eval()
+    envs = [sim.make_env(tc.suite, 0, image_size=128) for _ in range(min(batch, episodes))]
+    steps, t0 = 0, time.perf_counter()
+    for first in range(0, episodes, len(envs)):
+        seeds = [eval_seed(0, i) for i in range(first, min(first + len(envs), episodes))]
+        steps += sum(n for _, n, _ in rollouts(envs[:len(seeds)], 0, composer, model, tc, seeds, "cpu"))
+    rate = steps / (time.perf_counter() - t0)
+    for env in envs:
+        env.close()
+    return rate
 
 
 def cmd_tracks(a) -> int:
@@ -1928,7 +2093,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--grid", type=_positive, default=None, help="the planner's n×n spatial tokens per view and "
                                                                  "modality (default: the preset's, cpu 4, paper 8)")
     q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS,
-                   help="what the planner predicts: delta actions (default) or the tool positions they command")
+                   help="what the planner predicts: the tool positions the demonstrations commanded (default) "
+                        "or their delta actions")
     q.add_argument("--perception-demos", type=_positive, default=None,
                    help=f"labelled videos per task for depth/layout/motion (default {TrainConfig.perception_demos})")
     q.add_argument("--perception-steps", type=_positive, default=None,
@@ -1936,6 +2102,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--shift", type=_shift_px, default=None, metavar="PX",
                    help="the planner's random image shift in pixels at 128² (default 4; 0 = none), the same on RGB, "
                         "D, B and T")
+    q.add_argument("--state-shift", type=float, default=None, metavar="M",
+                   help="the state variant's augmentation: objects and tool translated together by up to ±M metres "
+                        "in x and y (default 0)")
     q.add_argument("--curve-every", type=_positive, default=None,
                    help="every N planner steps, evaluate the EMA weights on a few fixed held-out initial states "
                         "and plot success.png in the run folder (default: off)")
@@ -1952,7 +2121,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "its simulation one)")
     q.add_argument("--action-steps", type=_positive, default=None,
                    help="actions executed per predicted chunk before the next plan (default the run's: 12 in "
-                        "the cpu preset, 8 in the paper's and in cpu runs trained before stop 21)")
+                        "the cpu preset, 8 in the paper's)")
+    q.add_argument("--batch", type=_positive, default=EVAL_BATCH,
+                   help=f"rollouts of a task stepped in lockstep, one planner call for all (default {EVAL_BATCH}); "
+                        f"the outcomes do not depend on it")
     q.add_argument("--device", default="cpu")
     q.add_argument("--results", default="results", help="where the result JSON goes")
 
@@ -1973,8 +2145,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     q = sub.add_parser("table", help="the results table from results/*.json")
     q.add_argument("--results", default="results")
-    q.add_argument("--rows", default="all", choices=TABLE_ROWS,
-                   help="today: results evaluated with eval's default sampler and actions per chunk; earlier: the rest")
+    q.add_argument("--markdown", action="store_true", help="the whole results page: RESULTS.md is this output")
+    q.add_argument("--chart", default=None, metavar="PNG",
+                   help="draw the headline setting's success per suite, ssi and dp beside the paper's, as a PNG")
     q.add_argument("--by-task", default=None, choices=list(sim.SUITES), metavar="SUITE",
                    help="that suite's rows task by task, each task pooled like a cell (and the row's mean)")
 
@@ -1987,6 +2160,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--sim", action="store_true")
     q.add_argument("--planner", action="store_true")
     q.add_argument("--perception", action="store_true")
+    q.add_argument("--eval", action="store_true",
+                   help="control steps/s of a 20-rollout evaluation (the default planner, random weights) beside the "
+                        "simulator's own")
+    q.add_argument("--batch", type=_positive, default=EVAL_BATCH, help="--eval's rollouts in lockstep")
     q.add_argument("--threads", type=_positive, default=2)
 
     q = sub.add_parser("tracks", help="Lucas–Kanade point tracks for any video")

@@ -13,6 +13,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import warnings
 
 import cv2
 import mujoco
@@ -243,6 +244,63 @@ def test_sim_record_with_labels():
         assert torch.allclose(ep["state"][:, 9 * i + 3:9 * i + 6], lab["body_xmat"][:, b, :, 0], atol=1e-5)
     assert ep["state"][:, 9 * len(movable):-1].abs().max() == 0                # padding
     assert ep["state"][0, -1] < 0.01 and ep["state"][-1, -1] > 0.1   # the drawer, closed, then open but for the last step
+
+
+def test_sim_gym_env_passes_check_env_and_runs_the_expert():
+    gymnasium = pytest.importorskip("gymnasium")
+    from gymnasium.utils.env_checker import check_env
+    env = sim.gym_env("spatial", 0, image_size=64)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            check_env(env.unwrapped)
+        assert not caught, [str(w.message) for w in caught]
+
+        spaces = gymnasium.spaces
+        assert env.action_space == spaces.Box(-1.0, 1.0, (7,), "float32")
+        assert isinstance(env.observation_space, spaces.Dict)
+        assert set(env.observation_space.spaces) == {"rgb", "proprio"}
+        assert env.observation_space["rgb"].shape == (2, 64, 64, 3)
+        assert env.observation_space["proprio"].shape == (sim.PROPRIO_DIM,)
+
+        obs, info = env.reset(seed=0)
+        assert obs in env.observation_space
+        assert info["is_success"] is False and info["instruction"] == sim.SUITES["spatial"][0].instruction
+        frame = env.render()
+        assert frame.shape == (64, 64, 3) and frame.dtype.name == "uint8"
+        assert torch.equal(torch.from_numpy(frame), torch.from_numpy(obs["rgb"][0]))   # the agentview frame
+
+        a = env.unwrapped.expert_action()
+        assert a.shape == (7,) and a.dtype.name == "float32" and a in env.action_space
+        for t in range(sim.STEP_LIMITS["spatial"]):   # the scripted expert solves it (61 steps from seed 0)
+            obs, reward, terminated, truncated, info = env.step(env.unwrapped.expert_action())
+            assert obs in env.observation_space
+            assert isinstance(info["is_success"], bool) and info["is_success"] == info["success"]
+            assert isinstance(reward, float) and isinstance(terminated, bool) and isinstance(truncated, bool)
+            if terminated or truncated:
+                break
+        assert info["is_success"] and terminated and reward == 1.0
+
+        # the spec rebuilds the same env through gymnasium.make (with its wrappers)
+        again = gymnasium.make(env.spec)
+        try:
+            obs2, _ = again.reset(seed=0)
+            obs0, _ = env.reset(seed=0)
+            assert torch.equal(torch.from_numpy(obs2["proprio"]), torch.from_numpy(obs0["proprio"]))
+        finally:
+            again.close()
+    finally:
+        env.close()
+
+
+def test_sim_gym_env_bad_arguments():
+    pytest.importorskip("gymnasium")
+    with pytest.raises(ValueError, match="render_mode"):
+        sim.gym_env("spatial", 0, render_mode="human")
+    with pytest.raises(ValueError, match="camera"):
+        sim.gym_env("spatial", 0, cameras=[])
+    with pytest.raises(ValueError, match="spatial task"):
+        sim.gym_env("spatial", 99)
 
 
 def test_sim_unstable_state_ends_episode_with_warning():
@@ -890,9 +948,11 @@ def test_layout_train_step_one_phrase_a_row_and_negatives():
     assert all(torch.isfinite(torch.tensor(losses))) and model.training
 
 
-def test_layout_bench_reports_ms():
-    r = layout.bench(image_size=64, reps=3, threads=1)
-    assert r["ms_per_frame"] > 0 and r["phrases"] == 1
+def test_layout_bench_reports_what_it_ran_and_restores_the_threads():
+    old = torch.get_num_threads()
+    r = layout.bench(image_size=64, phrases=2, reps=3, threads=1)
+    assert (r["phrases"], r["threads"], r["image_size"]) == (2, 1, 64) and torch.get_num_threads() == old
+    assert r["ms_min"] <= r["ms_per_frame"]   # the least disturbed repeat and the median
 
 
 def test_layout_grounding_dino_backend_tiny():
@@ -1482,7 +1542,31 @@ def test_planner_policy_history_and_queue():
     with pytest.raises(ValueError, match=r"n_action_steps 16: expected 1\.\.15"):
         planner.Policy(spy, n_action_steps=16)
     with pytest.raises(ValueError, match=r"obs\['rgb'\]: expected shape \(2, 3, H, W\)"):
-        pol.act({"rgb": torch.rand(1, 2, 3, 8, 8), "proprio": torch.rand(5)})
+        pol.act({"rgb": torch.rand(2, 3, 8), "proprio": torch.rand(5)})
+    with pytest.raises(ValueError, match=r"obs\['proprio'\]: expected shape \(1, 5\)"):   # a batch of one env
+        planner.Policy(spy).act({"rgb": torch.rand(1, 2, 3, 8, 8), "proprio": torch.rand(5)})
+
+
+def test_planner_policy_batch_rows_act_as_their_envs_alone():
+    """B envs in lockstep, one plan call for all: each row's actions are what its env's own Policy gives — DDIM
+    deterministically, DDPM from the row's own generator — and rows dropped by keep() leave the others unchanged."""
+    torch.manual_seed(0)
+    cfg = _planner_small(n_action_steps=3)
+    model = planner.DAP(cfg)
+    steps = [{k: v[:, 0] for k, v in _planner_obs(cfg, 3, rgb_hw=32, dhw=8).items()} for _ in range(8)]
+    seeds = (5, 6, 7)
+    for method in ("ddim", "ddpm"):
+        batch = planner.Policy(model, 4, method, [torch.Generator().manual_seed(s) for s in seeds])
+        acts = [batch.act(s) for s in steps[:4]]
+        batch.keep(torch.tensor([True, False, True]))                  # env 1 ended after four steps
+        acts += [torch.stack([a[0], torch.full_like(a[0], float("nan")), a[1]]) for a in
+                 (batch.act({k: v[[0, 2]] for k, v in s.items()}) for s in steps[4:])]
+        acts = torch.stack(acts)                                       # (8, 3, 7)
+        for r, seed in enumerate(seeds):
+            one = planner.Policy(model, 4, method, torch.Generator().manual_seed(seed))
+            alone = torch.stack([one.act({k: v[r] for k, v in s.items()}) for s in steps[:4 if r == 1 else 8]])
+            assert torch.allclose(acts[:len(alone), r], alone, atol=1e-5), (method, r)
+        assert not torch.allclose(acts[:, 0], acts[:, 2])              # the rows' own inputs and noise
 
 
 def test_planner_policy_resolves_lazy_steps_only_for_plans():
@@ -1511,14 +1595,19 @@ def test_planner_policy_runs_real_model():
     cfg = _planner_small()
     pol = planner.Policy(planner.DAP(cfg), num_steps=2, generator=torch.Generator().manual_seed(0))
     obs = {k: v[0, 0] for k, v in _planner_obs(cfg, 1).items()}
+    plans = []
+    predict = pol.model.predict_action
+    pol.model.predict_action = lambda *a, **k: plans.append(1) or predict(*a, **k)
     acts = torch.stack([pol.act(obs) for _ in range(9)])
     assert acts.shape == (9, 7) and torch.isfinite(acts).all()
+    assert len(plans) == -(-9 // cfg.n_action_steps)   # one plan per n_action_steps actions, queued in between
 
 
 def test_planner_bench_keys():
     r = planner.bench(_planner_small(), batch=4, repeats=1)
     assert set(r) >= {"params", "train_samples_per_s", "chunk_ms_ddim16", "chunk_ms_ddpm100", "threads"}
-    assert r["params"] > 0 and r["train_samples_per_s"] > 0 and r["chunk_ms_ddpm100"] > 0
+    assert r["params"] == sum(p.numel() for p in planner.DAP(_planner_small()).parameters())
+    assert r["threads"] == torch.get_num_threads()
 
 
 def test_bench_json_names_the_machine_it_measured(capsys):
@@ -1661,12 +1750,12 @@ def test_ssi_end_to_end_train_and_eval(_ssi_tiny_run):
     assert "| **mean** |" in r.stdout and "2 rollouts; standard error of the mean ±" in r.stdout
     res = json.loads((run / "eval-0.json").read_text())
     assert len(res["tasks"]) == 2 and 0.0 <= res["mean"] <= 1.0 and res["episodes"] == 1
-    assert res["sampler"] == ssi.TrainConfig().sampler == "ddpm16"
-    # a run trained before the sampler was a setting (its config stored DDIM's step count) loads and samples so too
-    legacy = _ssi_tiny_run / "legacy"
-    legacy.mkdir()
-    (legacy / "config.json").write_text(json.dumps({**cfg, "train": {**cfg["train"], "ddim_steps": 16}}))
-    assert ssi.load_config(str(legacy))[0].sampler == "ddpm16"
+    assert res["setting"]["sampler"] == ssi.TrainConfig().sampler == "ddpm16"
+    # LeRobot's eval_info.json: one entry per task, the same successes
+    info = json.loads((run / "eval_info.json").read_text())
+    assert [t["task_id"] for t in info["per_task"]] == [0, 1] and info["per_group"]["goal"]["n_episodes"] == 2
+    assert info["overall"]["pc_success"] == 100 * res["mean"] and info["overall"]["n_episodes"] == 2
+    assert [t["metrics"]["successes"] for t in info["per_task"]] == [[w == "1"] for w in res["rollouts"].values()]
     assert all(sum(kinds.values()) == 1 for kinds in res["outcomes"].values()) and "failed: lifted nothing" in r.stdout
     assert {t: w.count("1") / len(w) for t, w in res["rollouts"].items()} == res["tasks"]
     r = _cli(["compare", "runs/tiny", "runs/tiny"], _ssi_tiny_run)   # the same rollouts: no difference, no error
@@ -1675,13 +1764,24 @@ def test_ssi_end_to_end_train_and_eval(_ssi_tiny_run):
     # fewer actions executed per chunk: its own eval file and result cell; the default eval's files are kept
     r = _cli(["eval", "--run", "runs/tiny", "--episodes", "1", "--action-steps", "4"], _ssi_tiny_run)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert json.loads((run / "eval-0-a4.json").read_text())["action_steps"] == 4
-    assert json.loads((run / "eval-0.json").read_text())["action_steps"] == 12   # the cpu preset's
-    assert any(f.startswith("goal-ssi-0-") and "-a4-" in f for f in os.listdir(_ssi_tiny_run / "results"))
+    four = json.loads((run / "eval-0-a4.json").read_text())
+    assert four["setting"]["action_steps"] == 4
+    assert json.loads((run / "eval-0.json").read_text())["setting"]["action_steps"] == 12   # the cpu preset's
+    assert os.path.exists(ssi.result_path(four, str(_ssi_tiny_run / "results"))) and \
+        ssi.result_path(four) != ssi.result_path(res)
     r = _cli(["eval", "--run", "runs/tiny", "--episodes", "1", "--action-steps", "16"], _ssi_tiny_run)
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and "--action-steps" in lines[0] and "16" in lines[0]
 
+
+
+def test_ssi_eval_outcomes_do_not_depend_on_the_batch(_ssi_tiny_run):
+    """Rollouts stepped in lockstep, one planner call for all of them, end as they do one at a time: each draws
+    its diffusion noise and query points from its own generators."""
+    run = str(_ssi_tiny_run / "runs" / "tiny")
+    one, three = (ssi.evaluate(run, 3, 5, torch.device("cpu"), batch=b) for b in (1, 3))
+    assert one["rollouts"] == three["rollouts"] and one["control_steps"] == three["control_steps"]
+    assert one["grasp_xy_cm_median"] == three["grasp_xy_cm_median"]
 
 
 def test_ssi_ladder_replay_and_state_rungs(_ssi_tiny_run):
@@ -1705,7 +1805,7 @@ def test_ssi_ladder_replay_and_state_rungs(_ssi_tiny_run):
     r = _cli(["eval", "--run", "runs/state", "--episodes", "1"], _ssi_tiny_run)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads((run / "eval-0.json").read_text())
-    assert res["variant"] == "state" and sum(sum(k.values()) for k in res["outcomes"].values()) == 2
+    assert res["setting"]["variant"] == "state" and sum(sum(k.values()) for k in res["outcomes"].values()) == 2
 
 
 def test_ssi_hybrid_sampling_queries_more_moving_points(_ssi_tiny_run):
@@ -1737,16 +1837,17 @@ def test_ssi_track_targets_stay_bounded_and_a_diverged_stage_stops(_ssi_tiny_run
         ssi.fit("motion", opt, 5, step, ssi.RunLog(str(tmp_path / "log.jsonl")))
 
 def test_ssi_resume_continues_where_it_stopped(_ssi_tiny_run):
-    run = _ssi_tiny_run / "runs" / "tiny"
+    import shutil
+    run = _ssi_tiny_run / "runs" / "tiny-resumed"   # a copy: the shared run stays as other tests expect it
+    shutil.copytree(_ssi_tiny_run / "runs" / "tiny", run)
     before = ssi.load_file(str(run / "checkpoint.pt"))
     assert before["step"] == 20
     cfg = json.loads((run / "config.json").read_text())
     (run / "config.json").write_text(json.dumps({**cfg, "commit": "0started"}))   # as if trained at an older commit
-    r = _cli(["train", "--out", "runs/tiny", "--resume", "--steps", "30"], _ssi_tiny_run)
+    r = _cli(["train", "--out", "runs/tiny-resumed", "--resume", "--steps", "30"], _ssi_tiny_run)
     assert r.returncode == 0, r.stderr[-3000:]
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["commit"] == "0started" and cfg["resumed_at"] == [ssi.git_commit()]
-    (run / "config.json").write_text(json.dumps({**cfg, "commit": ssi.git_commit()}))   # later tests name result files for this commit
     after = ssi.load_file(str(run / "checkpoint.pt"))
     assert after["step"] == 30 and after["ema_updates"] == before["ema_updates"] + 10
     steps = [row["step"] for row in ssi.RunLog(str(run / "log.jsonl")).rows() if row.get("stage") == "planner"]
@@ -1799,7 +1900,7 @@ def test_ssi_train_unet_and_grid_flags_are_stored_with_the_run_and_rebuilt(_ssi_
     model = planner.DAP(cfgs["planner"])
     model.load_state_dict(ssi.load_file(os.path.join(run, "planner.pt")))   # as eval loads it
     assert len(model.unet.down) == 2
-    assert ssi.unet_name(model.cfg.down_dims) == "16-32" != ssi.preset_fields("cpu")["unet"]
+    assert ssi.unet_name(model.cfg.down_dims) == "16-32" != ssi.default_setting("goal", "dp")["unet"]
 
 
 def test_ssi_protocol_skips_a_cell_eval_has_measured(_ssi_tiny_run):
@@ -1825,10 +1926,10 @@ def test_ssi_rollout_executes_position_targets_as_targets():
     model = planner.DAP(ssi.module_configs(ssi.TrainConfig(variant="dp"))["planner"])
     chunk = torch.zeros(1, model.cfg.horizon, 7)
     chunk[..., :3], chunk[..., 6] = goal, -1.0
-    model.predict_action = lambda obs, *args, **kwargs: chunk
+    model.predict_action = lambda obs, *args, **kwargs: chunk.expand(len(obs["proprio"]), -1, -1)
     miss = {}
     for actions in ("target", "delta"):
-        ssi.rollout(env, 0, None, model, ssi.TrainConfig(variant="dp", actions=actions), 3, "cpu")
+        ssi.rollouts([env], 0, None, model, ssi.TrainConfig(variant="dp", actions=actions), [3], "cpu")
         miss[actions] = (env.proprio()[:3] - goal).norm().item()
     assert miss["target"] < 0.005 < 0.05 < miss["delta"], miss
 
@@ -1925,20 +2026,32 @@ def test_ssi_ddp_smoke_two_gloo_processes(_ssi_tiny_run):
     assert ck["step"] == 4
 
 
+def _result(seed=0, eval_seed=0, episodes=20, per_task=None, rollouts=None, finished="2026-01-01T00:00:00Z",
+            **setting) -> dict:
+    """A result as eval writes it: the defaults' setting of its suite and variant with `setting`'s changes."""
+    st = {**ssi.default_setting(setting.get("suite", "goal"), setting.get("variant", "dp"),
+                                setting.get("preset", "cpu")), **setting}
+    names = [t.name for t in sim.SUITES[st["suite"]]][:st["tasks"]]
+    if rollouts is not None:
+        per_task = {n: w.count("1") / len(w) for n, w in rollouts.items()}
+        episodes = len(next(iter(rollouts.values())))
+    per_task = per_task if per_task is not None else dict.fromkeys(names, 0.5)
+    return {"setting": st, "seed": seed, "eval_seed": eval_seed, "episodes": episodes, "tasks": per_task,
+            "mean": sum(per_task.values()) / len(per_task), "rollouts": rollouts or {}, "finished": finished,
+            "wall_s": 10.0}
+
+
 def test_ssi_results_table_by_task_pools_each_task_like_its_cell(tmp_path):
-    today = {"sampler": ssi.TrainConfig().sampler, "action_steps": ssi.preset_fields("cpu")["action_steps"],
-             "suite": "goal", "variant": "dp", "commit": "abc"}
     names = [t.name for t in sim.SUITES["goal"]]
 
-    def put(seed: int, eval_seed: int, episodes: int, first: float, **extra) -> None:
-        tasks = {n: (first if i == 0 else 0.5) for i, n in enumerate(names[:extra.get("n_tasks", len(names))])}
-        ssi.write_result({**today, "seed": seed, "eval_seed": eval_seed, "episodes": episodes, "tasks": tasks,
-                          "mean": sum(tasks.values()) / len(tasks), **extra}, str(tmp_path))
+    def put(seed: int, eval_seed: int, episodes: int, first: float, tasks: int = len(names)) -> None:
+        per = {n: (first if i == 0 else 0.5) for i, n in enumerate(names[:tasks])}
+        ssi.write_result(_result(seed, eval_seed, episodes, per, tasks=tasks), str(tmp_path))
 
     put(0, 0, 20, 1.0)
     put(0, 1, 10, 0.4)    # pooled with eval seed 0 by episodes: (20 × 1.0 + 10 × 0.4) / 30 = 0.8
     put(1, 0, 20, 0.0)
-    put(0, 0, 20, 0.9, n_tasks=2)
+    put(0, 0, 20, 0.9, tasks=2)
     rows = ssi.results_table(str(tmp_path), by_task="goal").splitlines()
     assert rows[0] == "| setting | variant | " + " | ".join(n.removeprefix("goal_") for n in names) + " | mean |"
     assert rows[2] == "| defaults | dp | 40.0 | " + "50.0 | " * (len(names) - 1) + "49.0 |"
@@ -1948,103 +2061,77 @@ def test_ssi_results_table_by_task_pools_each_task_like_its_cell(tmp_path):
     assert ssi.results_table(str(tmp_path), by_task="object").startswith("no object results in ")
 
 
-def test_ssi_image_shift_is_a_setting_of_its_own():
-    """Two runs that differ only in --shift write two result files, and a result without the field (written before
-    it was a setting) reads as the default shift."""
-    r = {"suite": "spatial", "variant": "dp", "seed": 0, "demos": 10, "steps": 3000, "preset": "cpu", "robot": "panda",
-         "sampler": "ddpm16", "action_steps": 12, "actions": "delta", "commit": "abc", "tasks": {}}
-    plain = ssi.result_path({**r, "shift": ssi.TrainConfig().shift})
-    assert ssi.result_path(r) == plain != ssi.result_path({**r, "shift": 0.0})
-    assert ssi.setting_tags({**r, "shift": 0.0}) == {"shift": "0 px image shift"} and ssi.setting_tags(r) == {}
+def test_ssi_result_files_are_named_by_their_whole_setting(tmp_path):
+    """Runs that differ in any setting (here only the image shift) write two files, a re-evaluation of the same
+    one replaces its file, and a row's tags name what differs from that suite's and variant's defaults."""
+    plain, shifted = _result(), _result(shift=0.0)
+    assert ssi.result_path(plain) != ssi.result_path(shifted)
+    assert ssi.result_path(plain) == ssi.result_path(_result(finished="2027-01-01T00:00:00Z"))
+    assert ssi.result_path(_result(eval_seed=1)) != ssi.result_path(plain)
+    assert ssi.setting_tags(shifted["setting"]) == {"shift": "0 px image shift"}
+    assert ssi.setting_tags(plain["setting"]) == {}
+    # the long suite's default ICMP budget is its own: on it, a long result is a default row
+    long = _result(suite="long", variant="ssi")["setting"]
+    assert "motion14000" in long["perception"] and ssi.setting_tags(long) == {}
+    assert ssi.setting_tags({**long, "perception": "depth1-layout1-motion1"}) == {
+        "perception": "depth1-layout1-motion1 perception"}
+    assert ssi.default_setting("goal", "dp")["perception"] == "none"
+    for st in (plain["setting"], long):   # what default_setting says is what a run on no flag records
+        tc = ssi.TrainConfig(suite=st["suite"], variant=st["variant"])
+        assert ssi.result_setting(tc, ssi.module_configs(tc)["planner"]) == st
 
 
 def test_ssi_results_table_marks_missing_cells(tmp_path):
-    # results as eval writes them today: with their sampler and actions per chunk
-    today = {"sampler": ssi.TrainConfig().sampler, "action_steps": ssi.preset_fields("cpu")["action_steps"],
-             "episodes": 20}
+    put = lambda **kw: ssi.write_result(_result(**kw), str(tmp_path))   # noqa: E731
+    for variant, seed, x in (("ssi", 0, 0.9), ("ssi", 1, 0.8), ("dp", 0, 0.5)):
+        put(variant=variant, seed=seed, tasks=1, rollouts={"goal_open_drawer": "1" * int(20 * x) + "0" * int(20 - 20 * x)})
+    put(suite="spatial", variant="ssi", tasks=1, rollouts={"spatial_next_to_bowl": "1" * 14 + "0" * 6})
+    put(variant="ssi", steps=100, tasks=1, rollouts={"goal_open_drawer": "1" * 2 + "0" * 18})
+    put(variant="ssi", seed=1, eval_seed=1, tasks=1, rollouts={"goal_open_drawer": "0" * 10})   # pooled: 16 / 30
+    table = ssi.results_table(str(tmp_path)).splitlines()
+    assert table[0] == "| setting | variant | spatial | goal |"
+    assert table[2:] == ["| 1 task | ssi | 70.0 (n=1, 20 rollouts) | 71.7 ± 25.9 (n=2, 50 rollouts) |",
+                         "| 1 task | dp | — | 50.0 (n=1, 20 rollouts) |",
+                         "| 1 task, 100 steps | ssi | — | 10.0 (n=1, 20 rollouts) |"]
+    # all four suites: the mean of the four and the paper's average beside it
+    for suite in ("object", "long"):
+        put(suite=suite, variant="ssi", tasks=1, rollouts={sim.SUITES[suite][0].name: "1" * 10 + "0" * 10})
+    put(suite="spatial", variant="ssi", tasks=1, steps=100, rollouts={"spatial_next_to_bowl": "0" * 20})
+    table = ssi.results_table(str(tmp_path)).splitlines()
+    assert table[0] == "| setting | variant | spatial | object | goal | long | mean | paper |"
+    assert table[2].endswith("| 71.7 ± 25.9 (n=2, 50 rollouts) | 50.0 (n=1, 20 rollouts) | **60.4** | 80.4 |")
+    assert table[3].endswith("| — | — |") and table[4].endswith("| — | — |")
+    assert ssi.results_table(str(tmp_path / "none")).startswith("no results in")
+    (tmp_path / "notes.json").write_text("{}")
+    assert ssi.main(["table", "--results", str(tmp_path)]) == 2
 
-    def put(result: dict) -> str:
-        return ssi.write_result({**today, **result}, str(tmp_path))
 
-    for variant, seed, mean in (("ssi", 0, 0.9), ("ssi", 1, 0.8), ("dp", 0, 0.5)):
-        put({"suite": "goal", "variant": variant, "seed": seed, "commit": "abc", "mean": mean})
-    put({"suite": "spatial", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.7})
-    put({"suite": "goal", "variant": "ssi", "seed": 0, "commit": "def", "mean": 0.9})
-    put({"suite": "goal", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.1, "steps": 100})
-    unet = ssi.preset_fields("cpu")["unet"]
-    old = put({"suite": "goal", "variant": "ssi", "seed": 1, "commit": "abc", "mean": 0.4, "unet": unet + "-128"})
-    put({"suite": "goal", "variant": "ssi", "seed": 2, "commit": "abc", "mean": 0.8, "unet": unet})
-    table = ssi.results_table(str(tmp_path))
-    # seed 0 re-evaluated: counted once; another budget its own row, another U-Net too
-    assert "| defaults | ssi | 70.0 (n=1, 200 rollouts) | 83.3 ± 5.8 (n=3, 600 rollouts) |" in table
-    assert "| 100 steps | ssi | — | 10.0 (n=1, 200 rollouts) |" in table
-    assert f"| {unet}-128 unet | ssi | — | 40.0 (n=1, 200 rollouts) |" in table and f"-u{unet}-128-" in old
-    grid = put({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.3, "grid": 8})
-    assert "| 8×8 grid | dp | — | 30.0 (n=1, 200 rollouts) |" in ssi.results_table(str(tmp_path)) and "-g8-" in grid
-    fewer = put({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.2, "action_steps": 4})
-    assert "| 4 actions per chunk | dp | — | 20.0 (n=1, 200 rollouts) |" in ssi.results_table(str(tmp_path))
-    assert "-a4-" in fewer
-    twelve = put({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.5, "action_steps": 12})
-    assert "-a12" not in twelve   # the preset's: the default row
-    assert "| defaults | dp | — | 50.0 (n=1, 200 rollouts) |" in table
-    # perception trained on other budgets: its own row and file; dp reads no SSI, so it has none to differ in
-    budgets = "depth500-layout250-motion700"
-    path = put({"suite": "spatial", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.6, "perception": budgets})
-    assert f"-p{budgets}-abc.json" in path and budgets != ssi.perception_name(ssi.TrainConfig())
-    assert ssi.perception_name(ssi.TrainConfig(variant="dp")) == "none"
-    # the long suite's default ICMP budget is its own: a long result on it is the default row, not a tagged one
-    long_default = ssi.perception_name(ssi.TrainConfig(suite="long"))
-    assert long_default != ssi.perception_name(ssi.TrainConfig()) and "motion14000" in long_default
-    result = {"suite": "long", "variant": "ssi", "seed": 0, "commit": "abc", "mean": 0.5, "perception": long_default,
-              **today}
-    assert ssi.result_path(result).endswith("-panda-abc.json") and ssi.setting_tags(result) == {}
-    table = ssi.results_table(str(tmp_path))
-    assert f"| defaults | ssi ({budgets} perception) | 60.0 (n=1, 200 rollouts) | — |" in table
-    assert "| defaults | ssi | 70.0 (n=1, 200 rollouts) |" in table
-    # re-evaluations on a fresh clone (every file the same mtime): the newest recorded time wins, not the name
-    for commit, finished, mean in (("zz9", "2026-01-02T00:00:00Z", 0.3), ("aa1", "2026-01-03T00:00:00Z", 0.2)):
-        put({"suite": "goal", "variant": "dp", "seed": 0, "commit": commit, "mean": mean, "finished": finished})
-    for f in tmp_path.iterdir():
-        os.utime(f, (1e9, 1e9))
-    assert "| defaults | dp | — | 20.0 (n=1, 200 rollouts) |" in ssi.results_table(str(tmp_path))
-    # a mean over the first few tasks, or of a planner predicting position targets, is a row of its own
-    few = put({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.7, "n_tasks": 4,
-               "actions": "target"})
-    assert "-0-t4-d10-" in few and "-target-abc.json" in few
-    assert "| 4 tasks, target actions | dp | — | 70.0 (n=1, 80 rollouts) |" in ssi.results_table(str(tmp_path))
-    # results written before eval recorded its sampler and actions per chunk ran DDIM-16 and 8, then the defaults
-    before = ssi.write_result({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.6,
-                               "episodes": 20}, str(tmp_path))
-    assert "-ddim16-a8-" in before
-    table = ssi.results_table(str(tmp_path))
-    assert "| ddim16 sampler, 8 actions per chunk | dp | — | 60.0 (n=1, 200 rollouts) |" in table
-    # the table of today's evaluation and the one of earlier samplers split the rows between them
-    today_rows, earlier_rows = ([r.split(" | ")[:2] for r in ssi.results_table(str(tmp_path), rows).splitlines()[2:]]
-                                for rows in ("today", "earlier"))
-    assert sorted(today_rows + earlier_rows) == sorted(r.split(" | ")[:2] for r in table.splitlines()[2:])
-    assert earlier_rows == [["| 4 actions per chunk", "dp"], ["| ddim16 sampler, 8 actions per chunk", "dp"]]
-    # one setting's variants side by side, the defaults first: ssi, its other perception budgets, then dp
-    rows = [line.split(" | ")[:2] for line in table.splitlines()[2:]]
-    assert rows[:3] == [["| defaults", "ssi"], ["| defaults", f"ssi ({budgets} perception)"], ["| defaults", "dp"]]
-    # another evaluation seed of a training seed: its own file, pooled with the first by rollouts, still one seed
-    other = put({"suite": "spatial", "variant": "ssi", "seed": 0, "eval_seed": 1, "commit": "abc", "mean": 0.4,
-                 "episodes": 10})
-    assert other.endswith("-panda-e1-abc.json")
-    assert "| defaults | ssi | 60.0 (n=1, 300 rollouts) |" in ssi.results_table(str(tmp_path))
-    # a folder whose results are all of one kind, asked for the other: says so, not that the folder is empty
-    only_earlier = tmp_path / "earlier"
-    ssi.write_result({"suite": "goal", "variant": "dp", "seed": 0, "commit": "abc", "mean": 0.6, "episodes": 20},
-                     str(only_earlier))
-    assert ssi.results_table(str(only_earlier), "today").startswith("none of the 1 results")
-    assert ssi.results_table(str(tmp_path / "none"), "today").startswith("no results in")
+def test_ssi_results_page_and_chart_from_a_headline_setting(tmp_path):
+    for suite in sim.SUITES:
+        for variant, x in (("ssi", 0.6), ("dp", 0.4)):
+            ssi.write_result(_result(suite=suite, variant=variant, tasks=1, steps=10000,
+                                     rollouts={sim.SUITES[suite][0].name: "1" * int(20 * x) + "0" * int(20 - 20 * x)}),
+                             str(tmp_path))
+    ssi.write_result(_result(suite="goal", variant="ssi", rollouts={"goal_open_drawer": "1"}), str(tmp_path))
+    page = ssi.results_page(str(tmp_path))
+    assert "Headline (1 task, 10000 steps): averaged over the four suites, ssi 60.0%, dp 40.0% — the paper: ssi " \
+           "80.4, dp 54.5." in page
+    assert page.count("| setting | variant |") == 2 and ssi.results_table(str(tmp_path)) in page
+    ssi.draw_chart(str(tmp_path), str(tmp_path / "suites.png"))
+    img = cv2.imread(str(tmp_path / "suites.png"))
+    assert img.shape == (300, 120 * 6 + 60, 3) and (img != 255).any()
+
+
+def test_ssi_results_md_is_what_table_markdown_prints():
+    """RESULTS.md is generated: regenerate it with python ssi.py table --markdown > RESULTS.md."""
+    with open(os.path.join(ROOT, "RESULTS.md")) as f:
+        assert f.read() == ssi.results_page(os.path.join(ROOT, "results"))
 
 
 def test_ssi_compare_pairs_rollouts_by_initial_state(tmp_path, capsys):
-    def evaluation(run, seed, rollouts=None, **extra):
+    def evaluation(run, seed, rollouts, suite="goal"):
         os.makedirs(tmp_path / run, exist_ok=True)
-        r = {"suite": "goal", "variant": run, "seed": 0, "eval_seed": seed, **extra}
-        if rollouts is not None:   # an evaluation of before per-rollout outcomes has none
-            r["rollouts"] = rollouts
+        r = _result(eval_seed=seed, suite=suite, rollouts=rollouts, tasks=len(rollouts))
         (tmp_path / run / f"eval-{seed}.json").write_text(json.dumps(r))
 
     evaluation("a", 0, {"t1": "1100", "t2": "1010"})
@@ -2063,10 +2150,10 @@ def test_ssi_compare_pairs_rollouts_by_initial_state(tmp_path, capsys):
     table = ssi.compare_table(str(tmp_path / "a"), str(tmp_path / "b"))
     assert "| 1 | 4 | 50.0% | 25.0% | +25.0 |" in table and "| all | 12 | 50.0% | 33.3% | +16.7 |" in table
     evaluation("c", 2, {"t1": "1"})
-    evaluation("old", 0, tasks={"t1": 1.0})
     evaluation("spatial", 0, {"t1": "1"}, suite="spatial")
-    for args, needle in ((["a", "c"], "share no evaluation seed"),
-                         (["a", "old"], "no per-rollout outcomes for evaluation seed 0 "),
+    os.makedirs(tmp_path / "other")
+    (tmp_path / "other" / "eval-0.json").write_text(json.dumps({"tasks": {"t1": 1.0}}))
+    for args, needle in ((["a", "c"], "share no evaluation seed"), (["a", "other"], "not an evaluation written by"),
                          (["a", "spatial"], "different suites"), (["a", "missing"], "neither a run folder")):
         assert ssi.main(["compare", *(str(tmp_path / x) for x in args)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
@@ -2075,14 +2162,12 @@ def test_ssi_compare_pairs_rollouts_by_initial_state(tmp_path, capsys):
 
 def test_ssi_compare_pools_a_result_file_with_its_cells_other_evaluation_seeds(tmp_path):
     # a fresh clone has results/ but no run folders: a result file stands for its whole cell
-    def put(variant, eval_seed, won, commit="abc", **extra):
-        return ssi.write_result({"suite": "goal", "variant": variant, "seed": 2, "eval_seed": eval_seed,
-                                 "commit": commit, "mean": won.count("1") / len(won), "episodes": len(won),
-                                 "rollouts": {"t1": won}, **extra}, str(tmp_path))
+    def put(variant, eval_seed, won, **setting):
+        return ssi.write_result(_result(2, eval_seed, variant=variant, tasks=1, rollouts={"t1": won}, **setting),
+                                str(tmp_path))
 
     a = put("ssi", 0, "1100")
     put("ssi", 1, "1110")
-    put("ssi", 2, "0000", commit="def")    # another training of the cell: not pooled with abc's
     put("ssi", 1, "1111", steps=100)       # another setting
     b = put("dp", 1, "0110")
     put("dp", 0, "1000")
