@@ -557,7 +557,8 @@ class DAP(nn.Module):
         """Sample a chunk (B, H, action_dim) in real units. generator: one, or one per batch row, so that each
         row's chunk is what it would be alone (randn)."""
         self.check_obs(obs)
-        s = traced(self, "encode", obs)(obs)
+        one = next(iter(obs.values())).shape[0] == 1   # one env: traced (see traced)
+        s = (traced(self, "encode", obs) if one else self.encode)(obs)
         c = self.cfg
         x_T = randn((s.shape[0], c.horizon, c.action_dim), generator, s.device)
         # the FiLM inputs of all sampling steps in one batch, then per step only the convolutions run (~10-15%
@@ -566,7 +567,7 @@ class DAP(nn.Module):
         B = s.shape[0]
         films = self.unet.films(torch.tensor(steps, device=s.device).repeat_interleave(B), s.repeat(len(steps), 1))
         film_of = {t: tuple(f[i * B:(i + 1) * B] for f in films) for i, t in enumerate(steps)}
-        denoise = traced(self.unet, "denoise", x_T, film_of[steps[0]])
+        denoise = traced(self.unet, "denoise", x_T, film_of[steps[0]]) if one else self.unet.denoise
         x0 = self.scheduler.sample(lambda x, t: denoise(x, film_of[int(t[0])]), x_T, num_steps, method, generator)
         return self.unnormalize_actions(x0)
 
@@ -595,7 +596,9 @@ def traced(module: nn.Module, method: str, *inputs):
     """module.<method> traced once per input signature, for inference at batch 1, where Python's per-module
     overhead dominates (tracing about halves a denoise call; ssi.py traces the perception modules with it
     too). The trace shares the module's parameters and buffers, so later in-place updates
-    (training, EMA, load_state_dict, set_normalizer) reach it. It runs no Python: check the inputs first."""
+    (training, EMA, load_state_dict, set_normalizer) reach it. It runs no Python: check the inputs first.
+    Callers trace one env's inputs only: making a trace costs about a second, and a batch of rollouts that shrinks
+    as they end would make one per size, where Python's overhead matters less anyway."""
     key = (method, _signature(inputs))
     traces = _TRACES.setdefault(module, {})
     if key not in traces:

@@ -301,7 +301,8 @@ def task_phrases(suite: str, task: int) -> list[str]:
 
 class PerceptionComposer:
     """Frozen MDE + LGOL + ICMP. __call__(frames (B,V,3,H,W) [0,1], instructions B, phrases B lists) → dict of
-    depth (B,V,C,h,w), boxes (B,V,P·K,4) px, scores (B,V,P·K), layout (B,V,1,H,W), tracks (B,V,N,H',2)."""
+    depth (B,V,C,h,w), boxes (B,V,P·K,4) px, scores (B,V,P·K), layout (B,V,1,H,W), tracks (B,V,N,H',2); the query
+    points are drawn from `generator`, or from generator[b] for frame b when it is a list of B."""
 
     def __init__(self, depth_net, localiser, tracker, n_points: int, sampling: str = "hybrid",
                  boxes_per_phrase: int = 4, text_backend: str = "hash"):
@@ -316,32 +317,36 @@ class PerceptionComposer:
 
     @torch.no_grad()
     def __call__(self, frames: torch.Tensor, instructions: list[str], phrases: list[list[str]],
-                 generator: torch.Generator | None = None, need_tracks: bool = True) -> dict:
+                 generator: torch.Generator | list | None = None, need_tracks: bool = True) -> dict:
         if frames.ndim != 5 or frames.shape[2] != 3 or not frames.is_floating_point():
             raise ValueError(f"frames: expected (B, V, 3, H, W) float in [0, 1], got {tuple(frames.shape)} "
                              f"{frames.dtype}")
         B, V, _, H, W = frames.shape
         dev = frames.device
         flat = frames.flatten(0, 1)
-        # the three networks traced (planner.traced, sharing their weights): at one frame of two views Python's
-        # per-module overhead is a quarter of perception
-        feats, _ = planner.traced(self.depth_net, "forward", frames)(frames)
+        # for one env's frames the three networks run traced (planner.traced, sharing their weights): at one frame
+        # of two views Python's per-module overhead is a quarter of perception
+        run = planner.traced if B == 1 else lambda module, method, *_: getattr(module, method)
+        feats, _ = run(self.depth_net, "forward", frames)(frames)
         P = max(len(p) for p in phrases)
         rows = [tuple(p) + (p[-1],) * (P - len(p)) for p in phrases]   # pad by repeating: boxes are max-merged
         tok, msk = self.text(tuple(s for r in rows for s in r))
         tok = tok.view(B, P, *tok.shape[1:]).to(dev).repeat_interleave(V, 0)
         msk = msk.view(B, P, -1).to(dev).repeat_interleave(V, 0)
-        raw = planner.traced(self.localiser, "forward", flat, tok, msk)(flat, tok, msk)   # (B·V·P, 5, h, w)
+        raw = run(self.localiser, "forward", flat, tok, msk)(flat, tok, msk)   # (B·V·P, 5, h, w)
         boxes, scores = self.localiser.decode(raw, H, W, self.k)                       # (B·V·P, K, 4), (B·V·P, K)
         boxes, scores = boxes.reshape(B, V, P * self.k, 4), scores.reshape(B, V, P * self.k)
         lmap = layout.layout_map(boxes, scores, H, W)
         out = {"depth": feats, "boxes": boxes, "scores": scores, "layout": lmap}
         if need_tracks:
-            pts = motion.sample_points(lmap.flatten(0, 1), self.n_points, self.sampling, generator=generator)
+            gens = generator if isinstance(generator, (list, tuple)) else None
+            pts = torch.cat([motion.sample_points(m, self.n_points, self.sampling, generator=g)   # frame b's own
+                             for m, g in zip(lmap, gens)]) if gens else \
+                motion.sample_points(lmap.flatten(0, 1), self.n_points, self.sampling, generator=generator)
             itok, imsk = self.text(tuple(instructions))
             args = (flat, itok.to(dev).repeat_interleave(V, 0), imsk.to(dev).repeat_interleave(V, 0),
                     lmap.flatten(0, 1), pts)
-            tr = planner.traced(self.tracker, "predict", *args)(*args)
+            tr = run(self.tracker, "predict", *args)(*args)
             out["tracks"] = tr.reshape(B, V, *tr.shape[1:])
         return out
 
@@ -818,22 +823,25 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
 # Rollouts and evaluation: closed loop, on initial states no demonstration started from. Perception runs lazily:
 # only for the To frames each plan uses (every n_action_steps), not for every control step.
 
-def perceive(composer: PerceptionComposer | None, obs: dict, phrases: list[str], pcfg, g, device,
-             text_backend: str = "hash") -> tuple[dict, dict]:
-    """One env observation → (the planner's obs step without (B, To) dims, the raw SSI for drawing)."""
+def perceive(composer: PerceptionComposer | None, obs: list[dict], phrases: list[str], pcfg, generators: list,
+             device, text_backend: str = "hash") -> tuple[dict, dict]:
+    """B env observations of one task → (the planner's obs step with a leading B, no To dim; the raw SSI (B, …)
+    for drawing); env i's ICMP query points are drawn from generators[i]."""
     import torch.nn.functional as F
-    text = instruction_vector(obs["instruction"], text_backend).to(device)
-    state = obs["state"].to(device) if pcfg.state_dim else None
+    text = torch.stack([instruction_vector(o["instruction"], text_backend) for o in obs]).to(device)
+    proprio = torch.stack([o["proprio"] for o in obs]).to(device)
+    state = torch.stack([o["state"] for o in obs]).to(device) if pcfg.state_dim else None
     if not reads_images(pcfg):                                             # state reads no image
-        return planner_obs(None, None, None, None, None, obs["proprio"].to(device), text, pcfg, 0, state), {}
-    x = _float_frames(obs["rgb"][None], device)                             # (1, V, 3, H, W)
-    rgb = F.interpolate(x[0], size=(pcfg.image_size,) * 2, mode="bilinear", antialias=True)
+        return planner_obs(None, None, None, None, None, proprio, text, pcfg, 0, state), {}
+    x = _float_frames(torch.stack([o["rgb"] for o in obs]), device)        # (B, V, 3, H, W)
+    rgb = F.interpolate(x.flatten(0, 1), size=(pcfg.image_size,) * 2, mode="bilinear", antialias=True)
+    rgb = rgb.view(*x.shape[:3], *rgb.shape[-2:])
     if not reads_ssi(pcfg):                                                # dp reads RGB + proprio only
-        return planner_obs(rgb, None, None, None, None, obs["proprio"].to(device), text, pcfg, x.shape[-1]), {}
-    ssi = composer(x, [obs["instruction"]], [phrases], generator=g)
-    step = planner_obs(rgb, ssi["depth"][0], ssi["boxes"][0], ssi["scores"][0], ssi["tracks"][0],
-                       obs["proprio"].to(device), text, pcfg, x.shape[-1])
-    return step, {k: v[0].cpu() for k, v in ssi.items()}
+        return planner_obs(rgb, None, None, None, None, proprio, text, pcfg, x.shape[-1]), {}
+    ssi = composer(x, [o["instruction"] for o in obs], [phrases] * len(obs), generator=generators)
+    step = planner_obs(rgb, ssi["depth"], ssi["boxes"], ssi["scores"], ssi["tracks"], proprio, text, pcfg,
+                       x.shape[-1])
+    return step, {k: v.cpu() for k, v in ssi.items()}
 
 
 def draw_ssi(rgb: torch.Tensor, ssi: dict, scale: int = 2) -> torch.Tensor:
@@ -943,10 +951,6 @@ def run_episodes(envs: list, seeds: list[int], act, videos: list | None = None, 
     return done
 
 
-def _stacked(steps: list[dict]) -> dict:
-    return {k: torch.stack([s[k] for s in steps]) for k in steps[0]}
-
-
 def rollouts(envs: list, task: int, composer: PerceptionComposer | None, model, tc: TrainConfig, seeds: list[int],
              device, videos: list | None = None, sampler: str | None = None, action_steps: int | None = None
              ) -> list[tuple[bool, int, Outcome]]:
@@ -961,20 +965,20 @@ def rollouts(envs: list, task: int, composer: PerceptionComposer | None, model, 
     gens = [torch.Generator().manual_seed(s) for s in seeds]
     phrases, pcfg = task_phrases(tc.suite, task), model.cfg
 
-    def see(i, obs):
+    def see(live, obs):
         if pcfg.state_dim:   # privileged: the state ceiling's input, read from the simulator
-            obs = {**obs, "state": envs[i].state()}
-        return perceive(composer, obs, phrases, pcfg, gens[i], device, tc.text_backend)
+            obs = [{**o, "state": envs[i].state()} for i, o in zip(live, obs)]
+        return perceive(composer, obs, phrases, pcfg, [gens[i] for i in live], device, tc.text_backend)
 
     def act(live, obs):
         frames = None
         if videos and any(videos[i] for i in live):
-            seen = [see(i, o) for i, o in zip(live, obs)]
-            frames = [torch.cat([draw_ssi(o["rgb"][v], {k: x[v] for k, x in ssi.items()}) if ssi else o["rgb"][v]
-                                 for v in range(o["rgb"].shape[0])], 1) for o, (_, ssi) in zip(obs, seen)]
-            actions = policy.act(_stacked([step for step, _ in seen]))
+            step, ssi = see(live, obs)
+            frames = [torch.cat([draw_ssi(o["rgb"][v], {k: x[j, v] for k, x in ssi.items()}) if ssi else o["rgb"][v]
+                                 for v in range(o["rgb"].shape[0])], 1) for j, o in enumerate(obs)]
+            actions = policy.act(step)
         else:
-            actions = policy.act(lambda: _stacked([see(i, o)[0] for i, o in zip(live, obs)]))
+            actions = policy.act(lambda: see(live, obs)[0])
         actions = actions.cpu()
         if tc.actions == "target":
             actions = delta_action(actions, torch.stack([o["proprio"] for o in obs]), envs[0].cfg.pos_scale)
@@ -1012,7 +1016,7 @@ def curve_success(model, tc: TrainConfig, composer: PerceptionComposer | None, d
     return wins / n
 
 
-EVAL_BATCH = 10   # rollouts stepped in lockstep by default
+EVAL_BATCH = 20   # rollouts of a task stepped in lockstep by default: a whole default evaluation of a task
 
 
 def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sampler: str | None = None,
@@ -1957,13 +1961,13 @@ def chunk_ms(cfgs: dict, threads: int, repeats: int = 20) -> float:
     obs = {"rgb": torch.randint(0, 256, (2, 128, 128, 3), dtype=torch.uint8),
            "proprio": torch.zeros(sim.PROPRIO_DIM), "instruction": sim.SUITES[tc.suite][0].instruction}
     phrases = task_phrases(tc.suite, 0)
-    g = torch.Generator().manual_seed(0)
-    older = [perceive(composer, obs, phrases, model.cfg, g, "cpu")[0]] * (model.cfg.n_obs_steps - 1)
+    g = [torch.Generator().manual_seed(0)]
+    older = [perceive(composer, [obs], phrases, model.cfg, g, "cpu")[0]] * (model.cfg.n_obs_steps - 1)
     times = []
     for _ in range(repeats + 2):
         t0 = time.perf_counter()
-        steps = older + [perceive(composer, obs, phrases, model.cfg, g, "cpu")[0]]
-        model.predict_action({k: torch.stack([s[k] for s in steps])[None] for k in steps[0]}, 16, "ddim")
+        steps = older + [perceive(composer, [obs], phrases, model.cfg, g, "cpu")[0]]
+        model.predict_action({k: torch.stack([s[k] for s in steps], 1) for k in steps[0]}, 16, "ddim")
         times.append(1000 * (time.perf_counter() - t0))
     return sorted(times[2:])[len(times[2:]) // 2]
 
