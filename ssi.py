@@ -1594,8 +1594,16 @@ def setting_tags(setting: dict) -> dict[str, str]:
     default = default_setting(setting["suite"], setting["variant"], setting["preset"])
     name = {**TAG_NAMES, "shift": lambda v: f"{128 * v:g} px image shift",
             "state_shift": lambda v: f"±{100 * v:g} cm state shift", "perception": lambda v: f"{v} perception"}
+    unread = UNREAD.get(setting["variant"], ("state_shift",))
     return {k: (name[k](v) if callable(name[k]) else name[k].format(v)) for k, v in setting.items()
-            if k not in ("suite", "variant") and v != default[k]}
+            if k not in ("suite", "variant", *unread) and v != default[k]}
+
+
+# what a variant never reads, so that it does not tag its rows: replay trains and samples nothing, state reads no
+# image, and only state reads the state shift
+UNREAD = {"replay": ("steps", "batch", "preset", "actions", "unet", "grid", "shift", "state_shift", "sampler",
+                     "action_steps"),
+          "state": ("shift",)}
 
 
 def load_results(folder: str = "results") -> list[dict]:

@@ -2076,6 +2076,10 @@ def test_ssi_result_files_are_named_by_their_whole_setting(tmp_path):
     assert ssi.setting_tags({**long, "perception": "depth1-layout1-motion1"}) == {
         "perception": "depth1-layout1-motion1 perception"}
     assert ssi.default_setting("goal", "dp")["perception"] == "none"
+    # what a variant never reads tags none of its rows: replay trains nothing, state reads no image
+    assert ssi.setting_tags({**ssi.default_setting("goal", "replay"), "actions": "delta", "steps": 5}) == {}
+    assert ssi.setting_tags({**ssi.default_setting("goal", "state"), "shift": 0.0, "state_shift": 0.03}) == {
+        "state_shift": "±3 cm state shift"}
     for st in (plain["setting"], long):   # what default_setting says is what a run on no flag records
         tc = ssi.TrainConfig(suite=st["suite"], variant=st["variant"])
         assert ssi.result_setting(tc, ssi.module_configs(tc)["planner"]) == st
