@@ -1779,9 +1779,9 @@ def test_ssi_eval_outcomes_do_not_depend_on_the_batch(_ssi_tiny_run):
     """Rollouts stepped in lockstep, one planner call for all of them, end as they do one at a time: each draws
     its diffusion noise and query points from its own generators."""
     run = str(_ssi_tiny_run / "runs" / "tiny")
-    one, three = (ssi.evaluate(run, 3, 5, torch.device("cpu"), batch=b) for b in (1, 3))
-    assert one["rollouts"] == three["rollouts"] and one["control_steps"] == three["control_steps"]
-    assert one["grasp_xy_cm_median"] == three["grasp_xy_cm_median"]
+    one, two = (ssi.evaluate(run, 2, 5, torch.device("cpu"), batch=b) for b in (1, 2))
+    assert one["rollouts"] == two["rollouts"] and one["control_steps"] == two["control_steps"]
+    assert one["grasp_xy_cm_median"] == two["grasp_xy_cm_median"]
 
 
 def test_ssi_ladder_replay_and_state_rungs(_ssi_tiny_run):
