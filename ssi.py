@@ -1530,8 +1530,8 @@ def eval_info(result: dict) -> dict:
 # ---------------------------------------------------------------------------------------------------------------
 # Results: one JSON per (setting, training seed, evaluation seed) under results/. A result stores its whole setting
 # — what was trained and how it was evaluated — and is named by the setting's hash, so results of different settings
-# never share a file and a changed default renames nothing. Tables are built from these files only: the protocol
-# can be completed over several sittings, and every cell says how many training seeds and rollouts it holds.
+# never share a file and a changed default renames nothing. Tables are built from these files only, so a protocol
+# may be stopped and resumed at any cell, and every cell says how many training seeds and rollouts it holds.
 
 SETTING = ("suite", "variant", "robot", "tasks", "demos", "steps", "batch", "preset", "actions", "unet", "grid",
            "shift", "state_shift", "sampler", "action_steps", "perception")   # a table row's tags read in this order
@@ -1871,7 +1871,7 @@ def cmd_compare(a) -> int:
 # ---------------------------------------------------------------------------------------------------------------
 # `protocol`: the paper's protocol (10 demos per task, 3 training seeds, 20 rollouts per task) for a set of variants.
 # Each cell is a train + eval that leaves results/<suite>-<variant>-<seed>-e0-<setting key>.json; finished cells are
-# skipped, an unfinished run is resumed, so the protocol can be completed over several sittings.
+# skipped and an unfinished run is resumed, so the protocol may be stopped and restarted at any point.
 
 def cmd_protocol(a) -> int:
     for variant in a.variants:
