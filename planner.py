@@ -259,8 +259,26 @@ class _SinusoidalEmb(nn.Module):
         return torch.cat([e.sin(), e.cos()], dim=-1)
 
 
+class _Conv1d(nn.Conv1d):
+    """nn.Conv1d with the same weights and state_dict, computed on wide layers as one matrix product over unfolded
+    windows (im2col). A chunk is only 16 steps long, and on a CPU oneDNN's direct convolution is slow on short, wide
+    inputs: the paper's 512- and 1024-channel levels run 2–3× faster as a product. On narrower layers (the cpu
+    preset's) oneDNN is as fast or faster, so they keep it."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B, C, L) -> (B, out_channels, L')."""
+        (k,), (s,), (p,) = self.kernel_size, self.stride, self.padding
+        if self.in_channels * k < 2048:
+            return super().forward(x)
+        cols = F.pad(x, (p, p)).unfold(2, k, s)                     # (B, C, L', k)
+        B, C, L, _ = cols.shape
+        y = F.linear(cols.transpose(1, 2).reshape(B * L, C * k), self.weight.reshape(self.out_channels, C * k),
+                     self.bias)
+        return y.view(B, L, self.out_channels).transpose(1, 2)
+
+
 def _conv_block(cin: int, cout: int, k: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv1d(cin, cout, k, padding=k // 2), nn.GroupNorm(8, cout), nn.Mish())
+    return nn.Sequential(_Conv1d(cin, cout, k, padding=k // 2), nn.GroupNorm(8, cout), nn.Mish())
 
 
 class _CondResBlock(nn.Module):
@@ -270,7 +288,7 @@ class _CondResBlock(nn.Module):
         super().__init__()
         self.block1, self.block2 = _conv_block(cin, cout, k), _conv_block(cout, cout, k)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * cout))
-        self.residual = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+        self.residual = _Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
 
     def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
         """x (B, cin, L), film (B, 2·cout, 1) = this block's film(cond), computed by ConditionalUnet1D.films."""
@@ -292,14 +310,14 @@ class ConditionalUnet1D(nn.Module):
         for i, (a, b) in enumerate(pairs):
             last = i == len(pairs) - 1
             self.down.append(nn.ModuleList([_CondResBlock(a, b, c, k), _CondResBlock(b, b, c, k),
-                                            nn.Identity() if last else nn.Conv1d(b, b, 3, 2, 1)]))
+                                            nn.Identity() if last else _Conv1d(b, b, 3, 2, 1)]))
         self.mid = nn.ModuleList([_CondResBlock(dims[-1], dims[-1], c, k), _CondResBlock(dims[-1], dims[-1], c, k)])
         self.up = nn.ModuleList()
         for i, (a, b) in enumerate(reversed(pairs[1:])):
             last = i == len(pairs) - 1   # as Diffusion Policy: never true, so every up level upsamples
             self.up.append(nn.ModuleList([_CondResBlock(2 * b, a, c, k), _CondResBlock(a, a, c, k),
                                           nn.Identity() if last else nn.ConvTranspose1d(a, a, 4, 2, 1)]))
-        self.final = nn.Sequential(_conv_block(down_dims[0], down_dims[0], k), nn.Conv1d(down_dims[0], action_dim, 1))
+        self.final = nn.Sequential(_conv_block(down_dims[0], down_dims[0], k), _Conv1d(down_dims[0], action_dim, 1))
         # the residual blocks in registration order — denoise's — listed once, not registered twice (a plain list):
         # walking modules() on every chunk would cost Python time at batch 1
         self.res_blocks = [m for m in self.modules() if isinstance(m, _CondResBlock)]
@@ -401,6 +419,12 @@ class DAP(nn.Module):
             # [-1, 1] and the words that differ are the signal.
             self.text_mlp = nn.Sequential(nn.Linear(cfg.text_dim, w), nn.GELU(), nn.Linear(w, w))
             self.ln_text = nn.LayerNorm(w)   # unit scale, as ln_f gives the CLS
+        if cfg.state_dim:
+            # robomimic's low-dim encoder: an MLP over the normalised state and proprio. The U-Net's FiLM is linear
+            # in its condition, and a grasp needs the tool-to-object offset, a difference the raw state only holds
+            # across two of its entries
+            self.state_mlp = nn.Sequential(nn.Linear(cfg.state_dim + cfg.proprio_dim, 4 * w), nn.GELU(),
+                                           nn.Linear(4 * w, w))
         self.cls = nn.Parameter(torch.randn(w) * 0.02)
         self.type_emb = nn.Parameter(torch.randn(4, w) * 0.02)                  # cls, spatial, track, instruction
         self.blocks = nn.ModuleList([_Block(w, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.layers)])
@@ -420,7 +444,8 @@ class DAP(nn.Module):
     @property
     def s_dim(self) -> int:
         c = self.cfg
-        return c.n_obs_steps * (c.width + (c.width if c.text_dim else 0) + c.proprio_dim + c.state_dim)
+        return c.n_obs_steps * (c.width + (c.width if c.text_dim else 0) + c.proprio_dim
+                                + (c.state_dim + c.width if c.state_dim else 0))
 
     # ---- normaliser
     @torch.no_grad()
@@ -525,10 +550,13 @@ class DAP(nn.Module):
             # also straight into the condition, as proprio: at an episode's first step the CLS output hardly varies
             # across tasks, so the U-Net's FiLM must see the task directly
             s = torch.cat([s, instr.reshape(B, To, w)], dim=-1)
+        proprio = obs["proprio"].float() * self.proprio_scale + self.proprio_offset if c.proprio_dim else None
         if c.proprio_dim:
-            s = torch.cat([s, obs["proprio"].float() * self.proprio_scale + self.proprio_offset], dim=-1)
+            s = torch.cat([s, proprio], dim=-1)
         if c.state_dim:
-            s = torch.cat([s, obs["state"].float() * self.state_scale + self.state_offset], dim=-1)
+            state = obs["state"].float() * self.state_scale + self.state_offset
+            both = torch.cat([state, proprio], dim=-1) if c.proprio_dim else state
+            s = torch.cat([s, state, self.state_mlp(both)], dim=-1)
         return s.reshape(B, -1)
 
     # ---- diffusion

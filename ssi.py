@@ -173,7 +173,8 @@ class TrainConfig:
     actions: str = "target"         # what the planner predicts: "target" = the tool positions the demonstrations
                                     # commanded, turned back into a delta from the measured pose as each is executed
                                     # (Diffusion Policy's position control, which it found better than velocity
-                                    # control, and so it is here); "delta" = the recorded OSC delta actions (LIBERO's)
+                                    # control, and so it is here); "delta" = the recorded OSC delta actions (LIBERO's);
+                                    # "relative" = the targets minus the tool position the plan observed (UMI's)
     shift: float = 4 / 128          # planner augmentation: ±4 px at 128², the same on RGB, D, B and T
     state_shift: float = 0.0        # the state variant's augmentation: the scene and the tool translated together
                                     # by up to ± this many metres in x and y (objects, tool position, targets)
@@ -267,9 +268,14 @@ def sampling_of(variant: str) -> str:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# The action representation: the recorded OSC deltas, or the tool positions they commanded.
+# The action representation: the recorded OSC deltas, the tool positions they commanded, or those positions relative
+# to the tool's position when the chunk was planned (UMI's relative trajectory). Absolute targets ask the U-Net to
+# carry the current position into its output through FiLM; where it does so badly, a replan restarts its chunk from
+# the wrong place (above the plate, from the carry height again). A relative chunk starts at zero by construction
+# and spends the normalised range on a chunk's reach instead of the workspace, but the planner must then compute
+# the object-to-tool offset that an absolute grasp target reads off the state directly.
 
-ACTIONS = ("delta", "target")
+ACTIONS = ("delta", "target", "relative")
 
 
 def target_actions(actions: torch.Tensor, proprio: torch.Tensor, pos_scale: float = sim.SimConfig.pos_scale
@@ -279,6 +285,21 @@ def target_actions(actions: torch.Tensor, proprio: torch.Tensor, pos_scale: floa
     and the gripper unchanged."""
     out = actions.clone()
     out[..., :3] = proprio[..., :3] + actions[..., :3] * pos_scale
+    return out
+
+
+def relative_actions(chunk: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+    """Target chunks (B, H, 7) → relative to the tool position in proprio (B, PROPRIO_DIM), the newest observation
+    of their plan; absolute_actions is the inverse."""
+    out = chunk.clone()
+    out[..., :3] = chunk[..., :3] - proprio[:, None, :3].to(chunk)
+    return out
+
+
+def absolute_actions(chunk: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+    """Relative actions (B, ..., 7) → targets, given the tool position (B, PROPRIO_DIM) their plan observed."""
+    out = chunk.clone()
+    out[..., :3] = chunk[..., :3] + proprio.view(len(proprio), *[1] * (chunk.dim() - 2), -1)[..., :3].to(chunk)
     return out
 
 
@@ -686,18 +707,17 @@ def translate_scene(proprio: torch.Tensor, state: torch.Tensor, actions: torch.T
     state = torch.cat([objs.flatten(2), state[..., -1:]], -1)
     proprio = proprio.clone()
     proprio[..., :3] += d
-    if tc.actions == "target":
+    if tc.actions != "delta":   # position targets (relative ones are taken after the translation)
         actions = actions.clone()
         actions[..., :3] += d
     return proprio, state, actions
 
 
-def planner_batch(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig, g: torch.Generator, device,
-                  augment: bool = True) -> tuple[dict, torch.Tensor]:
-    """Samples at global step indices idx (B,): To observation steps ending at t, and the chunk of H actions starting
-    at t − To + 1 (Diffusion Policy's alignment; executed are pred[To−1 : To−1+n]). Indices are clamped inside the
-    episode; past its end the arm holds still (zero motion, or with tc.actions "target" the last commanded position;
-    the last gripper command)."""
+def chunks(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig) -> tuple:
+    """At global step indices idx (B,): the episode of each (B,), its To observation steps ending at t (B, To) as
+    global indices, and the chunk of H actions starting at t − To + 1 (B, H, 7) (Diffusion Policy's alignment;
+    executed are pred[To−1 : To−1+n]). Indices are clamped inside the episode; past its end the arm holds still
+    (zero motion, or with position actions the last commanded position; the last gripper command)."""
     To, H = pcfg.n_obs_steps, pcfg.horizon
     ep = torch.searchsorted(cache["start"], idx, right=True) - 1
     start, length = cache["start"][ep], cache["length"][ep]
@@ -706,8 +726,17 @@ def planner_batch(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig, g: torc
     raw = t[:, None] - (To - 1) + torch.arange(H)
     a = cache["actions"][start[:, None] + raw.clamp(0, None).minimum(length[:, None] - 1)].clone()
     past = raw >= length[:, None]
-    hold = slice(3, 6) if tc.actions == "target" else slice(0, 6)   # a target holds the last one's position
+    hold = slice(0, 6) if tc.actions == "delta" else slice(3, 6)   # a target holds the last one's position
     a[..., hold] = a[..., hold].masked_fill(past[..., None], 0.0)
+    return ep, o, a
+
+
+def planner_batch(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig, g: torch.Generator, device,
+                  augment: bool = True) -> tuple[dict, torch.Tensor]:
+    """Training samples at global step indices idx (B,): the observations of chunks(), augmented, and their action
+    chunks (B, H, 7) in tc.actions' representation."""
+    ep, o, a = chunks(cache, idx, pcfg, tc)
+    To = pcfg.n_obs_steps
     rgb = cache["rgb"][o].float() / 255 if "rgb" in cache else None
     dep, boxes, scores, tracks = None, None, None, None
     if "depth" in cache:
@@ -729,6 +758,8 @@ def planner_batch(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig, g: torc
     proprio, state = cache["proprio"][o], cache["state"][o] if "state" in cache else None
     if augment and state is not None and tc.state_shift:
         proprio, state, a = translate_scene(proprio, state, a, tc, g)
+    if tc.actions == "relative":
+        a = relative_actions(a, proprio[:, -1])
     text = cache["text"][ep][:, None].expand(-1, To, -1)
     obs = planner_obs(rgb, dep, boxes, scores, tracks, proprio, text, pcfg, cache["image_size"], state)
     return {k: v.to(device) for k, v in obs.items()}, a.to(device)
@@ -754,6 +785,15 @@ def barrier() -> None:
         dist.barrier()
 
 
+def training_actions(cache: dict, pcfg, tc: TrainConfig) -> torch.Tensor:
+    """What the action normaliser is fitted on: every recorded action (N, 7), or for relative actions every
+    training chunk (N, H, 7), whose offsets span a chunk's reach rather than the workspace."""
+    if tc.actions != "relative":
+        return cache["actions"]
+    _, o, a = chunks(cache, torch.arange(len(cache["actions"])), pcfg, tc)
+    return relative_actions(a, cache["proprio"][o[:, -1]])
+
+
 def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: RunLog, resume: bool,
                   composer: "PerceptionComposer | None" = None):
     """The DAP's training loop; with tc.curve_every, the learning curve's points (curve_success) on the way."""
@@ -762,7 +802,7 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
     rank, world = distributed()
     torch.manual_seed(tc.seed)                       # identical initial weights on every rank
     model = planner.DAP(pcfg).to(device)
-    model.set_normalizer(cache["actions"], cache["proprio"], cache["text"], cache.get("state"))
+    model.set_normalizer(training_actions(cache, pcfg, tc), cache["proprio"], cache["text"], cache.get("state"))
     ema = planner.EMA(model, pcfg.ema_power, pcfg.ema_max)
     opt, sched = planner.make_optimizer(model, tc.steps)
     ckpt = os.path.join(run, "checkpoint.pt")
@@ -964,6 +1004,7 @@ def rollouts(envs: list, task: int, composer: PerceptionComposer | None, model, 
                             generator=[torch.Generator(device=device).manual_seed(s) for s in seeds])
     gens = [torch.Generator().manual_seed(s) for s in seeds]
     phrases, pcfg = task_phrases(tc.suite, task), model.cfg
+    anchor = [None]   # relative actions: the tool position (live rows, PROPRIO_DIM) each row's chunk was planned at
 
     def see(live, obs):
         if pcfg.state_dim:   # privileged: the state ceiling's input, read from the simulator
@@ -971,7 +1012,7 @@ def rollouts(envs: list, task: int, composer: PerceptionComposer | None, model, 
         return perceive(composer, obs, phrases, pcfg, [gens[i] for i in live], device, tc.text_backend)
 
     def act(live, obs):
-        frames = None
+        frames, planning = None, not policy.queue
         if videos and any(videos[i] for i in live):
             step, ssi = see(live, obs)
             frames = [torch.cat([draw_ssi(o["rgb"][v], {k: x[j, v] for k, x in ssi.items()}) if ssi else o["rgb"][v]
@@ -979,11 +1020,18 @@ def rollouts(envs: list, task: int, composer: PerceptionComposer | None, model, 
             actions = policy.act(step)
         else:
             actions = policy.act(lambda: see(live, obs)[0])
-        actions = actions.cpu()
-        if tc.actions == "target":
-            actions = delta_action(actions, torch.stack([o["proprio"] for o in obs]), envs[0].cfg.pos_scale)
+        actions, proprio = actions.cpu(), torch.stack([o["proprio"] for o in obs])
+        if tc.actions == "relative":
+            anchor[0] = proprio if planning else anchor[0]
+            actions = absolute_actions(actions, anchor[0])
+        if tc.actions != "delta":
+            actions = delta_action(actions, proprio, envs[0].cfg.pos_scale)
         return actions, frames
-    return run_episodes(envs, seeds, act, videos, policy.keep)
+
+    def keep(rows):
+        policy.keep(rows)
+        anchor[0] = anchor[0][rows] if anchor[0] is not None else None
+    return run_episodes(envs, seeds, act, videos, keep)
 
 
 def replays(envs: list, seeds: list[int], actions: list[torch.Tensor], videos: list | None = None
@@ -1385,6 +1433,8 @@ def train_config(a) -> tuple[TrainConfig, dict]:
 def cmd_train(a) -> int:
     import shutil
     run = a.out or os.path.join("runs", f"{a.suite}-{a.variant}-{a.seed}")
+    if os.path.exists(run) and not os.path.isdir(run):
+        raise ValueError(f"--out {run}: a file, not a folder; name a new or existing run folder")
     if a.resume:
         tc, cfgs = load_config(run)
         tc.steps = a.steps or tc.steps
@@ -1444,7 +1494,7 @@ def cmd_train(a) -> int:
             build_once(cache_path, build_cache)
         barrier()
         cache = load_file(cache_path, "SSI cache")
-        if tc.actions == "target":   # the cache keeps the recorded deltas: every variant and seed shares it
+        if tc.actions != "delta":   # the cache keeps the recorded deltas: every variant and seed shares it
             cache["actions"] = target_actions(cache["actions"], cache["proprio"])
         log = RunLog(os.path.join(run, "log.jsonl"))
         curve = tc.curve_every and rank == 0
@@ -2105,8 +2155,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--grid", type=_positive, default=None, help="the planner's n×n spatial tokens per view and "
                                                                  "modality (default: the preset's, cpu 4, paper 8)")
     q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS,
-                   help="what the planner predicts: the tool positions the demonstrations commanded (default) "
-                        "or their delta actions")
+                   help="what the planner predicts: the tool positions the demonstrations commanded (default), "
+                        "their delta actions, or the positions relative to the tool when the chunk is planned")
     q.add_argument("--perception-demos", type=_positive, default=None,
                    help=f"labelled videos per task for depth/layout/motion (default {TrainConfig.perception_demos})")
     q.add_argument("--perception-steps", type=_positive, default=None,

@@ -1259,6 +1259,21 @@ def test_planner_presets():
         planner.PlannerConfig.cpu(use_rgb=False, use_depth=False, use_layout=False, use_tracks=False)
 
 
+@pytest.mark.parametrize("cin,cout,k,stride,pad", [(512, 32, 5, 1, 2), (1024, 64, 3, 2, 1), (2048, 7, 1, 1, 0)])
+def test_planner_conv1d_as_a_product_equals_torch_conv1d(cin, cout, k, stride, pad):
+    """The U-Net's im2col convolution (its wide layers) gives nn.Conv1d's outputs and gradients with the same
+    weights."""
+    torch.manual_seed(0)
+    ref, mine = torch.nn.Conv1d(cin, cout, k, stride, pad), planner._Conv1d(cin, cout, k, stride, pad)
+    mine.load_state_dict(ref.state_dict())
+    x = torch.randn(3, cin, 16, requires_grad=True)
+    y_ref, y = ref(x), mine(x)
+    assert y.shape == y_ref.shape and torch.allclose(y, y_ref, atol=1e-5)
+    g_ref = torch.autograd.grad(y_ref.square().sum(), [x, ref.weight, ref.bias])
+    g = torch.autograd.grad(y.square().sum(), [x, mine.weight, mine.bias])
+    assert all(torch.allclose(a, b, atol=1e-4) for a, b in zip(g, g_ref))
+
+
 # ------------------------------------------------------------------------------------------------------- scheduler
 def test_planner_scheduler_matches_diffusers_numbers():
     sch = planner.NoiseScheduler(100)
@@ -1724,6 +1739,14 @@ def test_ssi_cli_bad_input_is_one_line_exit_2(args, needle, tmp_path):
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr
 
 
+def test_ssi_train_into_a_file_is_one_line_exit_2_and_keeps_the_file(tmp_path):
+    (tmp_path / "taken").write_text("mine")
+    r = _cli(["train", "--out", "taken"], tmp_path, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "taken" in r.stderr
+    assert (tmp_path / "taken").read_text() == "mine"
+
+
 def test_ssi_bad_choice_names_valid_choices(tmp_path):
     r = _cli(["collect", "--suite", "nope"], tmp_path, timeout=120)
     assert all(s in r.stderr for s in sim.SUITES)
@@ -1932,6 +1955,41 @@ def test_ssi_rollout_executes_position_targets_as_targets():
         ssi.rollouts([env], 0, None, model, ssi.TrainConfig(variant="dp", actions=actions), [3], "cpu")
         miss[actions] = (env.proprio()[:3] - goal).norm().item()
     assert miss["target"] < 0.005 < 0.05 < miss["delta"], miss
+
+
+def test_ssi_rollout_executes_relative_actions_from_the_plans_tool_position():
+    # a planner that always plans the same offset: each plan moves the tool by it from where that plan saw the tool,
+    # and holds there until the next plan
+    env = sim.make_env("spatial", 0, max_steps=24)
+    obs, _ = env.reset(seed=3)
+    start, offset = obs["proprio"][:3].clone(), torch.tensor([0.05, -0.04, 0.03])
+    model = planner.DAP(ssi.module_configs(ssi.TrainConfig(variant="dp"))["planner"])
+    chunk = torch.zeros(1, model.cfg.horizon, 7)
+    chunk[..., :3], chunk[..., 6] = offset, -1.0
+    model.predict_action = lambda obs, *args, **kwargs: chunk.expand(len(obs["proprio"]), -1, -1)
+    ssi.rollouts([env], 0, None, model, ssi.TrainConfig(variant="dp", actions="relative"), [3], "cpu")
+    assert model.cfg.n_action_steps == 12   # 24 steps: two plans
+    assert (env.proprio()[:3] - (start + 2 * offset)).norm() < 0.01
+
+
+def test_ssi_relative_chunks_start_at_the_newest_observed_tool_position():
+    ep = sim.record_episode(sim.make_env("spatial", 0, render=False), seed=1)
+    targets = ssi.target_actions(ep["actions"], ep["proprio"])
+    n = len(targets)
+    cache = {"actions": targets, "proprio": ep["proprio"], "text": torch.zeros(1, 4), "length": torch.tensor([n]),
+             "start": torch.tensor([0]), "image_size": 32}
+    pcfg = planner.PlannerConfig.cpu(state_dim=sim.STATE_DIM, use_rgb=False, use_depth=False, use_layout=False,
+                                     use_tracks=False, text_dim=4, proprio_dim=sim.PROPRIO_DIM)
+    idx = torch.arange(n)
+    _, o, absolute = ssi.chunks(cache, idx, pcfg, ssi.TrainConfig(actions="target"))
+    rel = ssi.relative_actions(absolute, cache["proprio"][o[:, -1]])
+    assert torch.allclose(ssi.absolute_actions(rel, cache["proprio"][o[:, -1]]), absolute, atol=1e-6)
+    # the executed first action of a relative chunk is one commanded step from the tool, the absolute target is
+    # anywhere in the workspace
+    first = rel[:, pcfg.n_obs_steps - 1, :3].norm(dim=-1)
+    assert first.max() <= 3 ** 0.5 * sim.SimConfig.pos_scale + 1e-6 < absolute[:, pcfg.n_obs_steps - 1, :3].norm(dim=-1).min()
+    fitted = ssi.training_actions(cache, pcfg, ssi.TrainConfig(actions="relative"))
+    assert fitted.shape == (n, pcfg.horizon, 7) and torch.allclose(fitted, rel)
 
 
 def test_ssi_outcome_tells_a_grasp_from_a_miss():
