@@ -117,8 +117,10 @@ class PlannerConfig:
             n_points=8,                      # 16 track tokens: 1 + 32 + 16 = 49 tokens per step (paper: 257)
             layers=2, heads=4, mlp_ratio=2,  # the transformer is the largest cost: 2 layers of 49 tokens halve it
             width=64,                        # faster steps: a 10-demo planner lacks training steps more than width
-            down_dims=(32, 64, 128),         # three levels (16 → 8 → 4 steps), as Diffusion Policy: two levels
-                                             # sample faster but succeed far less often
+            down_dims=(48, 96, 192),         # three levels (16 → 8 → 4 steps), as Diffusion Policy: two levels
+                                             # sample faster but succeed far less often. The width buys precision:
+                                             # every planner measured places more often at 48-96-192 than at
+                                             # 32-64-128 (README, the ceiling ladder)
             step_embed_dim=64,
             warmup=100,                      # short runs (a few thousand steps) cannot spend 500 on warm-up
             n_action_steps=12,               # 12 of 16 actions per chunk (Diffusion Policy: 8): each DDPM plan is a
