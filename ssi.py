@@ -1004,7 +1004,7 @@ def rollouts(envs: list, task: int, composer: PerceptionComposer | None, model, 
                             generator=[torch.Generator(device=device).manual_seed(s) for s in seeds])
     gens = [torch.Generator().manual_seed(s) for s in seeds]
     phrases, pcfg = task_phrases(tc.suite, task), model.cfg
-    anchor = [None]   # relative actions: the tool position (live rows, PROPRIO_DIM) each row's chunk was planned at
+    anchor = None   # relative actions: the tool position (live rows, PROPRIO_DIM) each row's chunk was planned at
 
     def see(live, obs):
         if pcfg.state_dim:   # privileged: the state ceiling's input, read from the simulator
@@ -1012,6 +1012,7 @@ def rollouts(envs: list, task: int, composer: PerceptionComposer | None, model, 
         return perceive(composer, obs, phrases, pcfg, [gens[i] for i in live], device, tc.text_backend)
 
     def act(live, obs):
+        nonlocal anchor
         frames, planning = None, not policy.queue
         if videos and any(videos[i] for i in live):
             step, ssi = see(live, obs)
@@ -1020,17 +1021,19 @@ def rollouts(envs: list, task: int, composer: PerceptionComposer | None, model, 
             actions = policy.act(step)
         else:
             actions = policy.act(lambda: see(live, obs)[0])
-        actions, proprio = actions.cpu(), torch.stack([o["proprio"] for o in obs])
+        actions = actions.cpu()
+        if tc.actions == "delta":
+            return actions, frames
+        proprio = torch.stack([o["proprio"] for o in obs])
         if tc.actions == "relative":
-            anchor[0] = proprio if planning else anchor[0]
-            actions = absolute_actions(actions, anchor[0])
-        if tc.actions != "delta":
-            actions = delta_action(actions, proprio, envs[0].cfg.pos_scale)
-        return actions, frames
+            anchor = proprio if planning else anchor
+            actions = absolute_actions(actions, anchor)
+        return delta_action(actions, proprio, envs[0].cfg.pos_scale), frames
 
     def keep(rows):
+        nonlocal anchor
         policy.keep(rows)
-        anchor[0] = anchor[0][rows] if anchor[0] is not None else None
+        anchor = anchor[rows] if anchor is not None else None
     return run_episodes(envs, seeds, act, videos, keep)
 
 
