@@ -262,16 +262,14 @@ class _SinusoidalEmb(nn.Module):
 
 
 class _Conv1d(nn.Conv1d):
-    """nn.Conv1d with the same weights and state_dict, computed on wide layers as one matrix product over unfolded
-    windows (im2col). A chunk is only 16 steps long, and on a CPU oneDNN's direct convolution is slow on short, wide
-    inputs: the paper's 512- and 1024-channel levels run 2–3× faster as a product. On narrower layers (the cpu
-    preset's) oneDNN is as fast or faster, so they keep it."""
+    """nn.Conv1d with the same weights and state_dict, computed as one matrix product over unfolded windows
+    (im2col). A chunk is only 16 steps long, and on a CPU oneDNN's direct convolution is slow on such short inputs:
+    the paper's 512- and 1024-channel levels run 2–3× faster as a product, and even the cpu preset's narrow ones
+    train and sample faster (its backward pass most of all)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x (B, C, L) -> (B, out_channels, L')."""
         (k,), (s,), (p,) = self.kernel_size, self.stride, self.padding
-        if self.in_channels * k < 2048:
-            return super().forward(x)
         cols = F.pad(x, (p, p)).unfold(2, k, s)                     # (B, C, L', k)
         B, C, L, _ = cols.shape
         y = F.linear(cols.transpose(1, 2).reshape(B * L, C * k), self.weight.reshape(self.out_channels, C * k),

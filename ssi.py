@@ -1427,9 +1427,9 @@ def train_config(a) -> tuple[TrainConfig, dict]:
     if a.state_shift is not None:
         tc.state_shift = a.state_shift
     cfgs = module_configs(tc)
-    shape = {k: v for k, v in (("down_dims", a.unet), ("grid", a.grid)) if v}
-    if shape:
-        cfgs["planner"] = planner.PlannerConfig(**{**asdict(cfgs["planner"]), **shape})
+    chosen = {k: v for k, v in (("down_dims", a.unet), ("grid", a.grid), ("lr", a.lr)) if v}
+    if chosen:
+        cfgs["planner"] = planner.PlannerConfig(**{**asdict(cfgs["planner"]), **chosen})
     return tc, cfgs
 
 
@@ -1586,8 +1586,8 @@ def eval_info(result: dict) -> dict:
 # never share a file and a changed default renames nothing. Tables are built from these files only, so a protocol
 # may be stopped and resumed at any cell, and every cell says how many training seeds and rollouts it holds.
 
-SETTING = ("suite", "variant", "robot", "tasks", "demos", "steps", "batch", "preset", "actions", "unet", "grid",
-           "shift", "state_shift", "sampler", "action_steps", "perception")   # a table row's tags read in this order
+SETTING = ("suite", "variant", "robot", "tasks", "demos", "steps", "batch", "lr", "preset", "actions", "unet",
+           "grid", "shift", "state_shift", "sampler", "action_steps", "perception")   # a row's tags read in this order
 
 
 def unet_name(down_dims) -> str:
@@ -1606,8 +1606,8 @@ def perception_name(tc: TrainConfig) -> str:
 def result_setting(tc: TrainConfig, pcfg, sampler: str | None = None, action_steps: int | None = None) -> dict:
     """The setting of a run evaluated with `sampler` and `action_steps` (default: the run's own)."""
     st = {"suite": tc.suite, "variant": tc.variant, "robot": tc.robot, "tasks": len(task_indices(tc.suite, tc.tasks)),
-          "demos": tc.demos, "steps": tc.steps, "batch": tc.batch, "preset": tc.preset, "actions": tc.actions,
-          "unet": unet_name(pcfg.down_dims), "grid": pcfg.grid, "shift": tc.shift, "state_shift": tc.state_shift,
+          "demos": tc.demos, "steps": tc.steps, "batch": tc.batch, "lr": pcfg.lr, "preset": tc.preset,
+          "actions": tc.actions, "unet": unet_name(pcfg.down_dims), "grid": pcfg.grid, "shift": tc.shift, "state_shift": tc.state_shift,
           "sampler": sampler or tc.sampler, "action_steps": action_steps or pcfg.n_action_steps,
           "perception": perception_name(tc)}
     return {k: st[k] for k in SETTING}
@@ -1637,7 +1637,7 @@ def write_result(result: dict, folder: str = "results") -> str:
 
 
 TAG_NAMES = {"tasks": lambda v: f"{v} task{'s' * (v != 1)}", "demos": "{} demos", "steps": "{} steps", "batch": "batch {}",
-             "preset": "{} preset", "robot": "{}", "unet": "{} unet", "grid": "{0}×{0} grid", "sampler": "{} sampler",
+             "lr": "lr {:g}", "preset": "{} preset", "robot": "{}", "unet": "{} unet", "grid": "{0}×{0} grid", "sampler": "{} sampler",
              "action_steps": "{} actions per chunk", "actions": "{} actions"}
 
 
@@ -1654,7 +1654,7 @@ def setting_tags(setting: dict) -> dict[str, str]:
 
 # what a variant never reads, so that it does not tag its rows: replay trains and samples nothing, state reads no
 # image, and only state reads the state shift
-UNREAD = {"replay": ("steps", "batch", "preset", "actions", "unet", "grid", "shift", "state_shift", "sampler",
+UNREAD = {"replay": ("steps", "batch", "lr", "preset", "actions", "unet", "grid", "shift", "state_shift", "sampler",
                      "action_steps"),
           "state": ("shift",)}
 
@@ -2095,6 +2095,16 @@ def _unet(s: str) -> tuple[int, ...]:
     return dims
 
 
+def _lr(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        v = 0.0
+    if not 0 < v < 1:
+        raise argparse.ArgumentTypeError(f"{s!r} is not a learning rate between 0 and 1, e.g. 2e-3")
+    return v
+
+
 def _sampler(s: str) -> str:
     try:
         parse_sampler(s)
@@ -2155,6 +2165,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--batch", type=_positive, default=None, help="planner batch size (default 64)")
     q.add_argument("--unet", type=_unet, default=None, help="planner U-Net channels per level, e.g. 64-128-256 "
                                                               "(default: the preset's)")
+    q.add_argument("--lr", type=_lr, default=None, help="the planner's peak learning rate (default: the preset's)")
     q.add_argument("--grid", type=_positive, default=None, help="the planner's n×n spatial tokens per view and "
                                                                  "modality (default: the preset's, cpu 4, paper 8)")
     q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS,

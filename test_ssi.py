@@ -1259,10 +1259,10 @@ def test_planner_presets():
         planner.PlannerConfig.cpu(use_rgb=False, use_depth=False, use_layout=False, use_tracks=False)
 
 
-@pytest.mark.parametrize("cin,cout,k,stride,pad", [(512, 32, 5, 1, 2), (1024, 64, 3, 2, 1), (2048, 7, 1, 1, 0)])
+@pytest.mark.parametrize("cin,cout,k,stride,pad", [(512, 32, 5, 1, 2), (1024, 64, 3, 2, 1), (2048, 7, 1, 1, 0),
+                                                     (7, 48, 5, 1, 2)])
 def test_planner_conv1d_as_a_product_equals_torch_conv1d(cin, cout, k, stride, pad):
-    """The U-Net's im2col convolution (its wide layers) gives nn.Conv1d's outputs and gradients with the same
-    weights."""
+    """The U-Net's im2col convolution gives nn.Conv1d's outputs and gradients with the same weights."""
     torch.manual_seed(0)
     ref, mine = torch.nn.Conv1d(cin, cout, k, stride, pad), planner._Conv1d(cin, cout, k, stride, pad)
     mine.load_state_dict(ref.state_dict())
@@ -1731,6 +1731,7 @@ def test_ssi_recollected_demonstrations_get_a_new_perception_folder(tmp_path):
     (["train", "--unet", "60-120"], "(60, 120)"),
     (["train", "--grid", "3"], "grid 3"),
     (["train", "--shift", "-3"], "'-3'"),
+    (["train", "--lr", "0"], "'0'"),
 ])
 def test_ssi_cli_bad_input_is_one_line_exit_2(args, needle, tmp_path):
     r = _cli(args, tmp_path, timeout=120)
@@ -1912,9 +1913,9 @@ def test_ssi_resumed_planner_matches_an_uninterrupted_one_bit_for_bit(_ssi_tiny_
     assert same(straight, resumed)
 
 
-def test_ssi_train_unet_and_grid_flags_are_stored_with_the_run_and_rebuilt(_ssi_tiny_run):
+def test_ssi_train_unet_grid_and_lr_flags_are_stored_with_the_run_and_rebuilt(_ssi_tiny_run):
     r = _cli(["train", *TINY, "--variant", "dp", "--steps", "5", "--unet", "16-32", "--grid", "8", "--shift", "0",
-              "--out", "runs/tiny-u"], _ssi_tiny_run)
+              "--lr", "3e-3", "--out", "runs/tiny-u"], _ssi_tiny_run)
     assert r.returncode == 0, r.stderr[-3000:]
     run = str(_ssi_tiny_run / "runs" / "tiny-u")
     tc, cfgs = ssi.load_config(run)
@@ -1924,6 +1925,8 @@ def test_ssi_train_unet_and_grid_flags_are_stored_with_the_run_and_rebuilt(_ssi_
     model.load_state_dict(ssi.load_file(os.path.join(run, "planner.pt")))   # as eval loads it
     assert len(model.unet.down) == 2
     assert ssi.unet_name(model.cfg.down_dims) == "16-32" != ssi.default_setting("goal", "dp")["unet"]
+    setting = ssi.result_setting(tc, cfgs["planner"])   # what its eval records: a row of its own
+    assert setting["lr"] == 3e-3 and ssi.setting_tags(setting)["lr"] == "lr 0.003"
 
 
 def test_ssi_protocol_skips_a_cell_eval_has_measured(_ssi_tiny_run):
