@@ -1607,7 +1607,8 @@ def result_setting(tc: TrainConfig, pcfg, sampler: str | None = None, action_ste
     """The setting of a run evaluated with `sampler` and `action_steps` (default: the run's own)."""
     st = {"suite": tc.suite, "variant": tc.variant, "robot": tc.robot, "tasks": len(task_indices(tc.suite, tc.tasks)),
           "demos": tc.demos, "steps": tc.steps, "batch": tc.batch, "lr": pcfg.lr, "preset": tc.preset,
-          "actions": tc.actions, "unet": unet_name(pcfg.down_dims), "grid": pcfg.grid, "shift": tc.shift, "state_shift": tc.state_shift,
+          "actions": tc.actions, "unet": unet_name(pcfg.down_dims), "grid": pcfg.grid, "shift": tc.shift,
+          "state_shift": tc.state_shift,
           "sampler": sampler or tc.sampler, "action_steps": action_steps or pcfg.n_action_steps,
           "perception": perception_name(tc)}
     return {k: st[k] for k in SETTING}
@@ -1637,8 +1638,8 @@ def write_result(result: dict, folder: str = "results") -> str:
 
 
 TAG_NAMES = {"tasks": lambda v: f"{v} task{'s' * (v != 1)}", "demos": "{} demos", "steps": "{} steps", "batch": "batch {}",
-             "lr": "lr {:g}", "preset": "{} preset", "robot": "{}", "unet": "{} unet", "grid": "{0}×{0} grid", "sampler": "{} sampler",
-             "action_steps": "{} actions per chunk", "actions": "{} actions"}
+             "lr": "lr {:g}", "preset": "{} preset", "robot": "{}", "unet": "{} unet", "grid": "{0}×{0} grid",
+             "sampler": "{} sampler", "action_steps": "{} actions per chunk", "actions": "{} actions"}
 
 
 def setting_tags(setting: dict) -> dict[str, str]:
