@@ -41,13 +41,15 @@ Public API
     env.expert_action() -> (7,) float32;  env.success() -> bool;  env.proprio() -> (17,) float32
     env.object_positions() -> scene object key -> world xyz (3,) float64
     env.model / env.data / env.renderer (None without rendering) / env.cameras;  env.label_groups() -> [(phrase, ids)]
+    env.replan_expert(seed=0): the expert restarted from the current state;  env.expert_tracks(labels, query_xy
+        (V, N, 2), horizon=16) -> (V, horizon, N, 2) px, query points carried over the expert's next steps
     record_episode(env, seed, labels=False) -> episode dict (keys: its docstring);  decode_rgb(ep) -> (T,V,H,W,3) uint8
     expert_stats(suite, robot, seeds, max_steps) -> task -> {success, mean_steps, max_steps};  expert_success(...)
     bench() -> dict(sim_steps_per_s, mj_steps_per_s)
     gym_env(suite, task, robot="panda", image_size=128, render_mode="rgb_array", max_steps=None) -> gymnasium.Env
         (optional gymnasium): Dict(rgb, proprio) observations, Box(-1, 1, (7,)) actions, info["is_success"]
     privileged labels (section at the end): encode_png, decode_png, frame_labels, pose_labels, stack_labels,
-    decode_depth, decode_seg, episode_tracks
+    decode_depth, decode_seg, carried_points, episode_tracks
 
 Example
     env = make_env("object", 0, robot="arx5")
@@ -757,6 +759,7 @@ class Env:
         mujoco.mj_step(m, d, nstep=self.cfg.settle_steps)
         self._warn0 = int(d.warning.number.sum())
         self._t = 0
+        self._z0 = {o.key: float(self._pos(o.key)[2]) for o in self.task.scene}
         self._expert = self._expert_plan(random.Random(rng.random()))
         return self._obs(), {"success": False, "task": self.task.name, "instruction": self.task.instruction}
 
@@ -912,6 +915,38 @@ class Env:
             out[-1] = self._drawer_q()
         return out.float()
 
+    def expert_tracks(self, labels: dict, query_xy: torch.Tensor, horizon: int = 16, seed: int = 0) -> torch.Tensor:
+        """The oracle rung's point tracks: query pixels (V, N, 2) of the current frame in each camera (labels: its
+        frame_labels), carried over the next horizon - 1 steps of the scripted expert restarted from here
+        (replan_expert(seed)) -> (V, horizon, N, 2) float32 pixel coords. What a perfect ICMP would predict: the
+        tracks of the demonstrations are the expert's future too. The env is left as it was: physics, controller,
+        step count and its own expert."""
+        if not self.cameras:
+            raise ValueError("expert_tracks needs an env made with render=True")
+        m = self.model
+        if getattr(self, "_backup", None) is None:
+            self._backup = mujoco.MjData(m)
+        mujoco.mj_copyData(self._backup, m, self.data)
+        saved = self._ctrl, self._t, self._expert
+        poses = [pose_labels(m, self.data, self.cameras)]
+        try:
+            self.replan_expert(seed)
+            with warnings.catch_warnings():   # a look ahead that goes unstable is only a look ahead
+                warnings.simplefilter("ignore")
+                for _ in range(horizon - 1):
+                    self.step(next(self._expert))
+                    poses.append(pose_labels(m, self.data, self.cameras))
+        finally:
+            mujoco.mj_copyData(self.data, m, self._backup)
+            self._ctrl, self._t, self._expert = saved
+        pose = {k: torch.stack([p[k] for p in poses]) for k in poses[0]}
+        geom_body = torch.tensor(m.geom_bodyid, dtype=torch.long)
+        fovy = m.cam_fovy[_camera_ids(m, self.cameras)].tolist()
+        return torch.stack([carried_points(torch.as_tensor(query_xy[v], dtype=torch.float32), labels["depth"][v],
+                                           labels["seg"][v], geom_body, fovy[v], pose["cam_xpos"][:, v],
+                                           pose["cam_xmat"][:, v], pose["body_xpos"], pose["body_xmat"])[0].float()
+                            for v in range(len(self.cameras))])
+
     def label_groups(self) -> list:
         """[(phrase, geom ids)] for every scene object (the cabinet splits into cabinet and drawer) + gripper."""
         gb = self.model.geom_bodyid.tolist()
@@ -989,9 +1024,29 @@ class Env:
             raise ValueError("expert_action() needs reset() first")
         return next(self._expert).float()
 
-    def _expert_plan(self, rng):
+    def replan_expert(self, seed: int = 0) -> None:
+        """Restarts the scripted expert from the current state, as if it had been in control all along: an op whose
+        goal already holds is skipped, a pick goes on from the phase its state is in (over its object: the slow
+        descent; holding it: the close; lifted: the transport, or the last descent over the place point), any other
+        op starts afresh. The oracle rung's tracks follow it (expert_tracks); it can also label a planner's states."""
+        if self._expert is None:
+            raise ValueError("replan_expert() needs reset() first")
+        self._expert = self._expert_plan(random.Random(seed), resume=True)
+
+    def _expert_plan(self, rng, resume: bool = False):
         for op in self.task.plan:
-            yield from getattr(self, f"_x_{op[0]}")(rng, *op[1:])
+            if not resume:
+                yield from getattr(self, f"_x_{op[0]}")(rng, *op[1:])
+                continue
+            C = self._contacts()
+            goal = {"pick": lambda: (op[3], op[1], op[2]), "open": lambda: ("open",), "close": lambda: ("closed",),
+                    "push": lambda: ("front", op[1])}[op[0]]()
+            if self._holds(goal, C):
+                continue
+            if op[0] == "pick":
+                yield from self._x_pick(rng, *op[1:], resume=True)
+            else:
+                yield from getattr(self, f"_x_{op[0]}")(rng, *op[1:])
         while True:
             yield self._hold_action(-1.0)
 
@@ -1053,28 +1108,43 @@ class Env:
             surf = float(c[2]) + HALF[kind]
         return c[:2], surf
 
-    def _x_pick(self, rng, src: str, dst: str, mode: str, offset=(0.0, 0.0)):
+    def _x_pick(self, rng, src: str, dst: str, mode: str, offset=(0.0, 0.0), resume: bool = False):
+        """resume (replan_expert): start in the phase the state is in. Held and lifted: the transport (or the last
+        descent, when already over the place point); held: the close; over the grasp point: the slow descent."""
         yaw, g, open_ = self._grasp_yaw_point(src)
         j = torch.tensor([rng.uniform(-0.002, 0.002), rng.uniform(-0.002, 0.002), 0.0], dtype=torch.float64)
         up = torch.tensor([0.0, 0.0, 0.07], dtype=torch.float64)
-        p, _ = self._tool_pose()   # travel level, then descend: a diagonal path sweeps what was just placed
-        yield from self._go(rng, [g[0] + j[0], g[1] + j[1], max(float(p[2]), float(g[2] + up[2]))], yaw, open_,
-                            tol=0.02)
-        yield from self._go(rng, g + j + up, yaw, open_, tol=0.015)
-        # a slow last approach and a long close: a planner's timing errors then cost millimetres, not the grasp
-        # (a planner trained on such demonstrations grasps far more often than on ones with speed 0.4, 5 waits)
-        yield from self._go(rng, g + j, yaw, open_, tol=0.006, speed=0.2, max_steps=40)
-        yield from self._wait(1.0, 8)
+        p, R = self._tool_pose()
+        held = resume and self._held(src, self._contacts())
+        lifted = held and float(self._pos(src)[2]) > self._z0[src] + 0.01
+        if held:   # the grasp's yaw is the tool's own: the object turns with the fingers that hold it
+            yaw = math.atan2(float(R[1, 0]), float(R[0, 0]))
+        else:
+            over = resume and float((p[:2] - g[:2] - j[:2]).norm()) < 0.015 and float(p[2]) < float(g[2] + up[2]) + 0.01
+            if not over:   # travel level, then descend: a diagonal path sweeps what was just placed
+                yield from self._go(rng, [g[0] + j[0], g[1] + j[1], max(float(p[2]), float(g[2] + up[2]))], yaw,
+                                    open_, tol=0.02)
+                yield from self._go(rng, g + j + up, yaw, open_, tol=0.015)
+            # a slow last approach and a long close: a planner's timing errors then cost millimetres, not the grasp
+            # (a planner trained on such demonstrations grasps far more often than on ones with speed 0.4, 5 waits)
+            yield from self._go(rng, g + j, yaw, open_, tol=0.006, speed=0.2, max_steps=40)
+        if not lifted:
+            yield from self._wait(1.0, 8)
         carry = 0.27 if dst == "cabinet" else 0.18
-        p, _ = self._tool_pose()
-        yield from self._go(rng, [p[0], p[1], carry], yaw, 1.0, tol=0.03, speed=0.6)
-        p, _ = self._tool_pose()
-        off = p - self._pos(src)
-        xy, surf = self._dest(dst, mode)
         margin = 0.03 if (mode == "in" and dst == "bowl") else 0.02 if mode == "in" else 0.012
-        place = torch.tensor([xy[0] + offset[0] + off[0], xy[1] + offset[1] + off[1],
-                              surf + HALF[self._objs[src].kind] + margin + off[2]], dtype=torch.float64)
-        yield from self._go(rng, [place[0], place[1], carry], yaw, 1.0, tol=0.015, speed=0.6)
+
+        def place_point():   # where the tool must be for the held object to sit at the destination
+            off = self._tool_pose()[0] - self._pos(src)
+            xy, surf = self._dest(dst, mode)
+            return torch.tensor([xy[0] + offset[0] + off[0], xy[1] + offset[1] + off[1],
+                                 surf + HALF[self._objs[src].kind] + margin + off[2]], dtype=torch.float64)
+        p, _ = self._tool_pose()
+        if not (lifted and float((p[:2] - place_point()[:2]).norm()) < 0.015 and float(p[2]) < carry):
+            yield from self._go(rng, [p[0], p[1], carry], yaw, 1.0, tol=0.03, speed=0.6)
+            place = place_point()
+            yield from self._go(rng, [place[0], place[1], carry], yaw, 1.0, tol=0.015, speed=0.6)
+        else:
+            place = place_point()
         yield from self._go(rng, place, yaw, 1.0, tol=0.008, speed=0.35, max_steps=25)
         yield from self._wait(open_, 4)
         yield from self._go(rng, place + up, yaw, open_, tol=0.012, max_steps=12)
@@ -1542,6 +1612,24 @@ def _query_depth(depth: torch.Tensor, seg: torch.Tensor, q: torch.Tensor, geom: 
     return torch.where(same, 1 / inv, depth[i, j])
 
 
+def carried_points(q: torch.Tensor, depth0: torch.Tensor, seg0: torch.Tensor, geom_body: torch.Tensor, fovy: float,
+                   cam_xpos: torch.Tensor, cam_xmat: torch.Tensor, body_xpos: torch.Tensor, body_xmat: torch.Tensor):
+    """Query pixels q (N, 2) of frame 0, lifted with its depth0 (H, W) m to world points, each attached to the body
+    of the geom under it in seg0 (H, W) (background: the static world body, 0) and carried with that body's poses
+    body_xpos (T, nbody, 3), body_xmat (T, nbody, 3, 3), projected through the camera poses cam_xpos (T, 3),
+    cam_xmat (T, 3, 3) -> pixel xy (T, N, 2) and z-depth (T, N); frame 0 of every pose is the query frame's."""
+    H, W = seg0.shape
+    i = q[:, 1].floor().long().clamp(0, H - 1)
+    j = q[:, 0].floor().long().clamp(0, W - 1)
+    geom = seg0[i, j]
+    body = torch.where(geom >= 0, geom_body[geom.clamp(min=0)], 0)
+    world = unproject_pixels(q, _query_depth(depth0, seg0, q, geom), cam_xpos[0], cam_xmat[0], fovy, H, W)
+    bpos, bmat = body_xpos[:, body], body_xmat[:, body]  # (T, N, 3), (T, N, 3, 3)
+    local = ((world - bpos[0]).unsqueeze(-2) @ bmat[0]).squeeze(-2)  # R_b^T (p - x_b)
+    pts = bpos + (bmat @ local.unsqueeze(-1)).squeeze(-1)  # (T, N, 3)
+    return project_points(pts, cam_xpos, cam_xmat, fovy, H, W)
+
+
 def episode_tracks(ep: dict, t0: int, view: int, query_xy: torch.Tensor, horizon: int = 16):
     """Exact 2D tracks of query pixels of frame t0 in one view, from the privileged labels.
     query_xy (N, 2) pixel coords -> tracks (horizon, N, 2) float32 pixel coords (tracks[0] = the queries),
@@ -1564,17 +1652,9 @@ def episode_tracks(ep: dict, t0: int, view: int, query_xy: torch.Tensor, horizon
     depth = depth[ts - t0]  # (horizon, H, W): the unique frames are t0, t0 + 1, ..., so frame t sits at t - t0
     seg0 = decode_png(lab["seg"][t0][view]).long() - 1
     H, W = seg0.shape
-    fovy = float(lab["cam_fovy"][view])
-    i = q[:, 1].floor().long().clamp(0, H - 1)
-    j = q[:, 0].floor().long().clamp(0, W - 1)
-    geom = seg0[i, j]
-    body = torch.where(geom >= 0, lab["geom_body"][geom.clamp(min=0)], 0)
-    cpos, cmat = lab["cam_xpos"][:, view], lab["cam_xmat"][:, view]
-    world = unproject_pixels(q, _query_depth(depth[0], seg0, q, geom), cpos[t0], cmat[t0], fovy, H, W)
-    bpos, bmat = lab["body_xpos"][:, body], lab["body_xmat"][:, body]  # (T, N, 3), (T, N, 3, 3)
-    local = ((world - bpos[t0]).unsqueeze(-2) @ bmat[t0]).squeeze(-2)  # R_b^T (p - x_b)
-    pts = bpos[ts] + (bmat[ts] @ local.unsqueeze(-1)).squeeze(-1)  # (horizon, N, 3)
-    xy, z = project_points(pts, cpos[ts], cmat[ts], fovy, H, W)
+    cpos, cmat = lab["cam_xpos"][ts, view], lab["cam_xmat"][ts, view]
+    xy, z = carried_points(q, depth[0], seg0, lab["geom_body"], float(lab["cam_fovy"][view]), cpos, cmat,
+                           lab["body_xpos"][ts], lab["body_xmat"][ts])
     inside = (xy[..., 0] >= 0) & (xy[..., 0] < W) & (xy[..., 1] >= 0) & (xy[..., 1] < H) & (z > 0)
     # The point lies inside the square of its 4 nearest pixel centres; a surface sampled there is at least as far as
     # the point at one of the corners, so the max of the 4 depths avoids false occlusion on steep surfaces.

@@ -45,11 +45,14 @@ import planner
 import sim
 
 # The planner's inputs per variant (paper Table I and the ablations); "uniform" is the full model whose ICMP query
-# points are all uniform (no hybrid sampling). Two rungs of a ceiling ladder sit above them: "state" reads the
-# simulator's privileged object state and no image (the ceiling of perfect perception), and "replay" trains nothing:
-# it replays each demonstration's recorded actions from that demonstration's own initial state (what the simulator's
-# determinism allows), its planner config unused.
+# points are all uniform (no hybrid sampling). Three rungs of a ceiling ladder sit above them: "oracle" is the full
+# model on an SSI built from the simulator's privileged labels (OracleComposer: true depth, one channel, the true
+# boxes and exact tracks; the ceiling of the interface itself), "state" reads the privileged object state and no
+# image (the ceiling of perfect perception), and "replay" trains nothing: it replays each demonstration's recorded
+# actions from that demonstration's own initial state (what the simulator's determinism allows), its planner config
+# unused.
 VARIANT_INPUTS = {**planner.VARIANTS, "uniform": planner.VARIANTS["ssi"],
+                  "oracle": {**planner.VARIANTS["ssi"], "depth_channels": 1},
                   "state": dict(use_rgb=False, use_depth=False, use_layout=False, use_tracks=False,
                                 state_dim=sim.STATE_DIM),
                   "replay": planner.VARIANTS["dp"]}
@@ -203,8 +206,8 @@ def module_configs(tc: TrainConfig) -> dict:
     dcfg = depth.DepthConfig.paper() if paper else depth.DepthConfig.cpu()
     lcfg = layout.LayoutConfig.paper() if paper else layout.LayoutConfig.cpu()
     mcfg = motion.MotionConfig.paper() if paper else motion.MotionConfig.cpu()
-    pcfg = preset_planner(tc.preset, proprio_dim=sim.PROPRIO_DIM, depth_channels=dcfg.feat_dim, text_dim=TEXT_DIM,
-                          **VARIANT_INPUTS[tc.variant])
+    pcfg = preset_planner(tc.preset, **{"proprio_dim": sim.PROPRIO_DIM, "depth_channels": dcfg.feat_dim,
+                                        "text_dim": TEXT_DIM, **VARIANT_INPUTS[tc.variant]})
     return {"depth": dcfg, "layout": lcfg, "motion": mcfg, "planner": pcfg}
 
 
@@ -256,6 +259,11 @@ def load_module(cls, cfg, path: str) -> torch.nn.Module:
 def reads_ssi(pcfg) -> bool:
     """False for a planner of RGB and proprio only (dp): it needs no perception module at all."""
     return pcfg.use_depth or pcfg.use_layout or pcfg.use_tracks
+
+
+def learns_perception(tc: TrainConfig) -> bool:
+    """Whether the variant's SSI comes from the trained MDE, LGOL and ICMP (False: none, or the oracle's labels)."""
+    return tc.variant != "oracle" and reads_ssi(module_configs(tc)["planner"])
 
 
 def reads_images(pcfg) -> bool:
@@ -370,6 +378,61 @@ class PerceptionComposer:
             tr = run(self.tracker, "predict", *args)(*args)
             out["tracks"] = tr.reshape(B, V, *tr.shape[1:])
         return out
+
+
+class OracleComposer:
+    """The oracle rung's Perception Composer: the SSI from the simulator's privileged labels instead of MDE, LGOL and
+    ICMP, the ceiling of the interface itself. Depth: the true depth in metres, one channel, area-pooled to the
+    planner's depth grid. Boxes: the true boxes of the phrases LGOL is asked for (score 1 where visible). Tracks:
+    exact tracks of points hybrid-sampled on the layout map those boxes paint, over the next H' steps — in a
+    demonstration its recorded future (sim.episode_tracks), in a rollout the scripted expert's next steps from the
+    current state (sim.Env.expert_tracks), which is what ICMP learns to predict. from_episode and from_envs return
+    PerceptionComposer's dict."""
+
+    def __init__(self, n_points: int, depth_size: int, horizon: int, sampling: str = "hybrid"):
+        self.n_points, self.depth_size, self.horizon, self.sampling = n_points, depth_size, horizon, sampling
+
+    def _compose(self, depth_m: torch.Tensor, boxes: torch.Tensor, scores: torch.Tensor, generators) -> dict:
+        """depth_m (B, V, H, W) metres, boxes (B, V, K, 4) px, scores (B, V, K); generators: one, or one per frame
+        → the SSI without tracks, and the query points (B, V, N, 2) in pixels."""
+        import torch.nn.functional as F
+        B, V, H, W = depth_m.shape
+        lmap = layout.layout_map(boxes, scores, H, W)
+        gens = generators if isinstance(generators, (list, tuple)) else [generators] * B
+        pts = torch.stack([motion.sample_points(m, self.n_points, self.sampling, generator=g)
+                           for m, g in zip(lmap, gens)])
+        dep = F.interpolate(depth_m.flatten(0, 1)[:, None], size=(self.depth_size,) * 2, mode="area")
+        return {"depth": dep.view(B, V, 1, *dep.shape[-2:]), "boxes": boxes, "scores": scores, "layout": lmap}, \
+            pts * torch.tensor([W, H], dtype=torch.float32)
+
+    def _normalised(self, tracks: torch.Tensor, size: int) -> torch.Tensor:
+        """(…, H', N, 2) px → (…, N, H', 2) in image units, bounded to one frame beyond each border (track_windows)."""
+        return (tracks / size).clamp(-1, 2).transpose(-2, -3)
+
+    def from_episode(self, ep: dict, ts: list[int], generator: torch.Generator) -> dict:
+        """The SSI of a labelled demonstration's frames ts."""
+        lab, S = ep["labels"], ep["image_size"]
+        depth_m = torch.stack([torch.stack([sim.decode_png(b) for b in lab["depth"][t]]) for t in ts]).float() / 1000
+        keep = torch.tensor([n in set(ep["objects"]) | {"gripper"} for n in lab["box_names"]])
+        ssi, pts = self._compose(depth_m, lab["boxes"][ts], (lab["box_valid"][ts] & keep).float(), generator)
+        ssi["tracks"] = torch.stack([torch.stack([self._normalised(sim.episode_tracks(ep, t, v, pts[b, v],
+                                                                                      self.horizon)[0], S)
+                                                  for v in range(pts.shape[1])]) for b, t in enumerate(ts)])
+        return ssi
+
+    def from_envs(self, envs: list, generators: list) -> dict:
+        """The SSI of each env's current state (one task's envs, rendering), env i's points from generators[i]."""
+        labels, keep = [], None
+        for env in envs:
+            groups = env.label_groups()
+            labels.append(sim.frame_labels(env.model, env.data, env.renderer, env.cameras, groups))
+            keep = torch.tensor([n in set(env.task.objects) | {"gripper"} for n, _ in groups])
+        ssi, pts = self._compose(torch.stack([lb["depth"] for lb in labels]),
+                                 torch.stack([lb["boxes"] for lb in labels]),
+                                 torch.stack([lb["box_valid"] & keep for lb in labels]).float(), generators)
+        ssi["tracks"] = torch.stack([self._normalised(env.expert_tracks(lb, p, self.horizon), env.image_size)
+                                     for env, lb, p in zip(envs, labels, pts)])
+        return ssi
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -609,10 +672,11 @@ def sampling_figures(files: list[tuple[str, int]], tc: TrainConfig, n_query: int
 # boxes (not maps) so the paper's box augmentations can act on it per batch; RGB at the planner's input size.
 
 @torch.no_grad()
-def build_ssi_cache(composer: PerceptionComposer | None, files: list[tuple[str, int]], suite: str, pcfg, device,
-                    seed: int, text_backend: str = "hash") -> dict:
+def build_ssi_cache(composer: PerceptionComposer | OracleComposer | None, files: list[tuple[str, int]], suite: str,
+                    pcfg, device, seed: int, text_backend: str = "hash") -> dict:
     """composer None: a planner that reads no SSI signal (the dp variant) gets RGB, proprio and actions only; one
-    that reads no image either (the state variant) gets no frames, and the privileged state."""
+    that reads no image either (the state variant) gets no frames, and the privileged state. An OracleComposer reads
+    the episodes' labels instead of their frames."""
     from tqdm import tqdm
     import torch.nn.functional as F
     g = torch.Generator().manual_seed(seed + 4)
@@ -643,7 +707,8 @@ def build_ssi_cache(composer: PerceptionComposer | None, files: list[tuple[str, 
             parts["rgb"].append(small.mul(255).round().to(torch.uint8).view(b, *x.shape[1:3], *small.shape[-2:]).cpu())
             if composer is None:
                 continue
-            out = composer(x, [ep["instruction"]] * b, [phrases] * b, generator=g)
+            out = composer.from_episode(ep, list(range(i, i + b)), g) if isinstance(composer, OracleComposer) else \
+                composer(x, [ep["instruction"]] * b, [phrases] * b, generator=g)
             parts["depth"].append(out["depth"].half().cpu())
             parts["boxes"].append(out["boxes"].cpu())
             parts["scores"].append(out["scores"].cpu())
@@ -863,10 +928,11 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
 # Rollouts and evaluation: closed loop, on initial states no demonstration started from. Perception runs lazily:
 # only for the To frames each plan uses (every n_action_steps), not for every control step.
 
-def perceive(composer: PerceptionComposer | None, obs: list[dict], phrases: list[str], pcfg, generators: list,
-             device, text_backend: str = "hash") -> tuple[dict, dict]:
+def perceive(composer: PerceptionComposer | OracleComposer | None, obs: list[dict], phrases: list[str], pcfg,
+             generators: list, device, text_backend: str = "hash", envs: list | None = None) -> tuple[dict, dict]:
     """B env observations of one task → (the planner's obs step with a leading B, no To dim; the raw SSI (B, …)
-    for drawing); env i's ICMP query points are drawn from generators[i]."""
+    for drawing); env i's ICMP query points are drawn from generators[i]. The oracle reads envs, in the states the
+    observations were made in."""
     import torch.nn.functional as F
     text = torch.stack([instruction_vector(o["instruction"], text_backend) for o in obs]).to(device)
     proprio = torch.stack([o["proprio"] for o in obs]).to(device)
@@ -878,7 +944,9 @@ def perceive(composer: PerceptionComposer | None, obs: list[dict], phrases: list
     rgb = rgb.view(*x.shape[:3], *rgb.shape[-2:])
     if not reads_ssi(pcfg):                                                # dp reads RGB + proprio only
         return planner_obs(rgb, None, None, None, None, proprio, text, pcfg, x.shape[-1]), {}
-    ssi = composer(x, [o["instruction"] for o in obs], [phrases] * len(obs), generator=generators)
+    ssi = {k: v.to(device) for k, v in composer.from_envs(envs, generators).items()} \
+        if isinstance(composer, OracleComposer) else \
+        composer(x, [o["instruction"] for o in obs], [phrases] * len(obs), generator=generators)
     step = planner_obs(rgb, ssi["depth"], ssi["boxes"], ssi["scores"], ssi["tracks"], proprio, text, pcfg,
                        x.shape[-1])
     return step, {k: v.cpu() for k, v in ssi.items()}
@@ -1009,7 +1077,8 @@ def rollouts(envs: list, task: int, composer: PerceptionComposer | None, model, 
     def see(live, obs):
         if pcfg.state_dim:   # privileged: the state ceiling's input, read from the simulator
             obs = [{**o, "state": envs[i].state()} for i, o in zip(live, obs)]
-        return perceive(composer, obs, phrases, pcfg, [gens[i] for i in live], device, tc.text_backend)
+        return perceive(composer, obs, phrases, pcfg, [gens[i] for i in live], device, tc.text_backend,
+                        [envs[i] for i in live])
 
     def act(live, obs):
         nonlocal anchor
@@ -1080,7 +1149,7 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     sampler = sampler or tc.sampler
     parse_sampler(sampler)
     pcfg = cfgs["planner"]
-    composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if reads_ssi(pcfg) else None
+    composer = composer_of(run, cfgs, tc, device)
     action_steps = action_steps or pcfg.n_action_steps
     model = replays_of = None
     if tc.variant == "replay":
@@ -1406,6 +1475,14 @@ def train_perception_stage(stage: str, tc: TrainConfig, cfgs: dict, data: str, t
     save_module(model.cpu(), cfgs[stage], path)
 
 
+def composer_of(run: str, cfgs: dict, tc: TrainConfig, device) -> PerceptionComposer | OracleComposer | None:
+    """What builds a run's SSI: its trained perception modules, the oracle's labels, or nothing (dp, state)."""
+    pcfg = cfgs["planner"]
+    if tc.variant == "oracle":
+        return OracleComposer(pcfg.n_points, pcfg.depth_size, pcfg.track_horizon, sampling_of(tc.variant))
+    return load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if reads_ssi(pcfg) else None
+
+
 def load_perception(run: str, cfgs: dict, tc: TrainConfig, sampling: str, device) -> PerceptionComposer:
     nets = [load_module(cls, cfgs[name], os.path.join(run, f"{name}.pt"))
             for name, cls in (("depth", depth.DepthNet), ("layout", layout.Localiser), ("motion", motion.TrackTransformer))]
@@ -1452,8 +1529,8 @@ def cmd_train(a) -> int:
     tasks = task_indices(tc.suite, tc.tasks)
     data = os.path.join(a.data, f"{tc.suite}_{tc.robot}")
     stages = ["collect", "depth", "layout", "motion", "planner"] if a.stage == "all" else [a.stage]
-    if a.stage == "all" and not reads_ssi(cfgs["planner"]):
-        stages = ["collect", "planner"]   # dp reads RGB + proprio, state no image: no perception to train for them
+    if a.stage == "all" and not learns_perception(tc):
+        stages = ["collect", "planner"]   # dp reads RGB + proprio, state no image, oracle labels: no perception
     if tc.variant == "replay":
         stages = [s for s in stages if s == "collect"] + ["replay"]
     t_start = time.time()
@@ -1471,7 +1548,7 @@ def cmd_train(a) -> int:
                 eps = [load_file(path, "episode") for path, _ in demo_files(data, tc.suite, tasks, tc.demos)]
                 atomic_save({t.name: [(e["seed"], e["actions"]) for e in eps if e["task"] == t.name]
                              for t in (sim.SUITES[tc.suite][k] for k in tasks)}, os.path.join(run, "replay.pt"))
-        if "planner" in stages and reads_ssi(cfgs["planner"]):
+        if "planner" in stages and learns_perception(tc):
             pdir = perception_dir(tc, tasks, data)
             for name in ("depth", "layout", "motion"):
                 src = os.path.join(pdir, f"{name}.pt")
@@ -1484,14 +1561,14 @@ def cmd_train(a) -> int:
     barrier()
     if "planner" in stages:
         pcfg = cfgs["planner"]
-        ssi_on = reads_ssi(pcfg)
         files = demo_files(data, tc.suite, tasks, tc.demos)
-        reads = sampling_of(tc.variant) if ssi_on else "state" if pcfg.state_dim else "rgb"
+        reads = "oracle" if tc.variant == "oracle" else sampling_of(tc.variant) if reads_ssi(pcfg) else \
+            "state" if pcfg.state_dim else "rgb"
         cache_path = os.path.join(perception_dir(tc, tasks, data), f"ssi{CACHE_VERSION}-{reads}"
                                   f"-d{tc.demos}-s{tc.seed}-{pcfg.image_size}-{files_key(files)}.pt")
         def build_cache():
-            composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if ssi_on else None
-            atomic_save(build_ssi_cache(composer, files, tc.suite, pcfg, device, tc.seed, tc.text_backend),
+            atomic_save(build_ssi_cache(composer_of(run, cfgs, tc, device), files, tc.suite, pcfg, device, tc.seed,
+                                        tc.text_backend),
                         cache_path)
         if rank == 0:
             build_once(cache_path, build_cache)
@@ -1501,7 +1578,7 @@ def cmd_train(a) -> int:
             cache["actions"] = target_actions(cache["actions"], cache["proprio"])
         log = RunLog(os.path.join(run, "log.jsonl"))
         curve = tc.curve_every and rank == 0
-        composer = load_perception(run, cfgs, tc, sampling_of(tc.variant), device) if curve and ssi_on else None
+        composer = composer_of(run, cfgs, tc, device) if curve else None
         train_planner(tc, pcfg, cache, run, device, log, a.resume, composer)
         if rank == 0:
             plot_losses(log, os.path.join(run, "loss.png"))
@@ -1597,7 +1674,9 @@ def unet_name(down_dims) -> str:
 
 def perception_name(tc: TrainConfig) -> str:
     """The perception training budgets the variant's planner read, e.g. 'depth500-layout750-motion7000'; 'none'
-    for one that reads no SSI (dp, state, replay)."""
+    for one that reads no SSI (dp, state, replay), 'oracle' for the oracle's privileged labels."""
+    if tc.variant == "oracle":
+        return "oracle"
     if not reads_ssi(module_configs(tc)["planner"]):
         return "none"
     return f"depth{tc.depth_steps}-layout{tc.layout_steps}-motion{tc.motion_steps}"
@@ -1936,6 +2015,7 @@ def cmd_protocol(a) -> int:
             args += ["--tasks", str(a.tasks)] if a.tasks else []
             args += ["--unet", unet_name(a.unet)] if a.unet else []
             args += ["--grid", str(a.grid)] if a.grid else []
+            args += ["--lr", f"{a.lr:g}"] if a.lr else []
             tc, cfgs = train_config(build_parser().parse_args(args))
             setting = result_setting(tc, cfgs["planner"])   # what its eval will write
             if os.path.exists(result_path({"setting": setting, "seed": seed, "eval_seed": 0})):
@@ -2217,6 +2297,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--preset", default="cpu", choices=PRESETS)
     q.add_argument("--unet", type=_unet, default=None, help="planner U-Net channels per level (default: the preset's)")
     q.add_argument("--grid", type=_positive, default=None, help="planner tokens per view side (default: the preset's)")
+    q.add_argument("--lr", type=_lr, default=None, help="planner peak learning rate (default: the preset's)")
     q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS)
     q.add_argument("--device", default="cpu")
 

@@ -547,6 +547,52 @@ def test_labels_bad_input(_labels_env):
     assert sim.decode_depth(ep).shape == (1, 2, 128, 128) and sim.decode_seg(ep).min() >= -1
 
 
+def test_sim_replanned_expert_resumes_in_the_phase_it_finds():
+    """replan_expert at any step of a demonstration (approach, descent, grasp, transport, place) finishes the task
+    about as fast as the uninterrupted expert: it neither starts the pick over nor backtracks."""
+    env = sim.make_env("spatial", 0, render=False)
+    env.reset(seed=11)
+    n = sum(1 for _ in iter(lambda: env.step(env.expert_action())[2:4] == (False, False), False)) + 1
+    for cut in range(0, n - 5, 9):
+        env.reset(seed=11)
+        for t in range(200):
+            if t == cut:
+                env.replan_expert(seed=2)
+            _, _, terminated, truncated, info = env.step(env.expert_action())
+            if terminated or truncated:
+                break
+        assert info["success"] and t + 1 <= n + 8, (cut, t + 1, n)
+    with pytest.raises(ValueError, match="reset"):
+        sim.make_env("spatial", 0, render=False).replan_expert()
+
+
+def test_sim_expert_tracks_follow_the_demonstration_and_leave_the_env_as_it_was():
+    """The oracle's tracks (the expert's look ahead) agree with the demonstration's own future from the same state,
+    and the env steps on afterwards as if no look ahead had been made."""
+    env = sim.make_env("spatial", 0)
+    ep = sim.record_episode(env, 4, labels=True)
+    g = torch.Generator().manual_seed(0)
+    for t0 in (10, 40):
+        twin, other = sim.make_env("spatial", 0), sim.make_env("spatial", 0, render=False)
+        for e in (twin, other):
+            e.reset(seed=4)
+            for a in ep["actions"][:t0]:
+                e.step(a)
+        lab = sim.frame_labels(twin.model, twin.data, twin.renderer, twin.cameras, twin.label_groups())
+        q = torch.rand(2, 64, 2, generator=g) * 128
+        tracks = twin.expert_tracks(lab, q, 16)
+        assert tracks.shape == (2, 16, 64, 2) and torch.allclose(tracks[:, 0], q, atol=1e-3)
+        ref = [sim.episode_tracks(ep, t0, v, q[v], 16)[0] for v in range(2)]
+        assert float((tracks[0] - ref[0]).norm(dim=-1).mean()) < 0.5                # agentview: a fixed camera
+        err, moved = (tracks[1] - ref[1]).norm(dim=-1).median(), (ref[1][-1] - ref[1][0]).norm(dim=-1).median()
+        assert float(err) < 0.1 * float(moved), (t0, float(err), float(moved))     # eye-in-hand moves with the arm
+        for a in ep["actions"][t0:t0 + 5]:
+            twin.step(a)
+            other.step(a)
+        assert torch.equal(twin.proprio(), other.proprio()) and torch.equal(twin.state(), other.state())
+        twin.close()
+
+
 # ==============================================================================================================
 # depth
 
@@ -1832,6 +1878,30 @@ def test_ssi_ladder_replay_and_state_rungs(_ssi_tiny_run):
     assert res["setting"]["variant"] == "state" and sum(sum(k.values()) for k in res["outcomes"].values()) == 2
 
 
+def test_ssi_ladder_oracle_rung(_ssi_tiny_run):
+    """oracle: the full planner on an SSI from the simulator's labels — true depth in one channel, true boxes, exact
+    tracks (in rollouts: the expert's look ahead) — trains and rolls out without any perception module."""
+    r = _cli(["train", *TINY, "--variant", "oracle", "--steps", "20", "--out", "runs/oracle"], _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    run = _ssi_tiny_run / "runs" / "oracle"
+    assert not (run / "depth.pt").exists() and not (run / "motion.pt").exists()
+    cache = [p for p in (_ssi_tiny_run / "runs" / "_perception").rglob("ssi*-oracle-*.pt")]
+    c = torch.load(cache[0], weights_only=True)
+    assert c["depth"].shape[2:] == (1, 16, 16) and 0.01 < float(c["depth"].float().min()) < 5   # metres
+    assert c["tracks"].shape[2:] == (8, 16, 2) and float(c["scores"].sum(-1).mean()) > 1.5    # object(s) + gripper
+    r = _cli(["eval", "--run", "runs/oracle", "--episodes", "1"], _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((run / "eval-0.json").read_text())
+    assert res["setting"]["variant"] == "oracle" and res["setting"]["perception"] == "oracle"
+    assert sum(sum(k.values()) for k in res["outcomes"].values()) == 2
+    # the composer's dict, from the envs' labels
+    env = sim.make_env("goal", 1)
+    env.reset(seed=0)
+    ssi_ = ssi.OracleComposer(8, 16, 16).from_envs([env], [torch.Generator().manual_seed(0)])
+    assert ssi_["depth"].shape == (1, 2, 1, 16, 16) and ssi_["tracks"].shape == (1, 2, 8, 16, 2)
+    assert int(ssi_["scores"].sum()) == 2 * 3                     # red cube, plate and gripper in both views
+
+
 def test_ssi_hybrid_sampling_queries_more_moving_points(_ssi_tiny_run):
     files = ssi.demo_files(str(_ssi_tiny_run / "data" / "goal_panda"), "goal", [0, 1], 3)
     share = ssi.sampling_figures(files, ssi.TrainConfig(suite="goal"), stride=4)
@@ -1941,6 +2011,11 @@ def test_ssi_protocol_skips_a_cell_eval_has_measured(_ssi_tiny_run):
     assert r.returncode == 0, r.stderr[-3000:]
     assert "goal dp seed 0: measured already" in r.stdout and set(os.listdir(_ssi_tiny_run / "runs")) == runs
     assert "| 2 tasks, 2 demos, 5 steps | dp |" in r.stdout
+    # another learning rate is another cell: protocol trains it, at that rate
+    r = _cli(["protocol", "--suite", "goal", "--tasks", "2", "--demos", "2", "--variants", "dp", "--seeds", "0",
+              "--steps", "5", "--episodes", "1", "--lr", "1e-3"], _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "measured already" not in r.stdout and "| 2 tasks, 2 demos, 5 steps, lr 0.001 | dp |" in r.stdout
 
 
 def test_ssi_rollout_executes_position_targets_as_targets():
