@@ -144,9 +144,11 @@ def _bert_features(texts: list[str], path: str, dim: int) -> tuple[torch.Tensor,
 STAGES = ("all", "collect", "depth", "layout", "motion", "planner")
 # LGOL and ICMP training steps per suite, the fewest that meet their held-out targets (boxes: recall ≥ 0.95 at
 # precision ≥ 0.9; tracks: error ≤ half that of points that stay still): the long suite's videos are ~1.5x as long
-# (two objects move in turn) and both its modules need twice the others' steps
+# (two objects move in turn) and both its modules need twice the others' steps. Spatial's tracks meet theirs at
+# 3,500 steps (held-out ADE 2.97 px against 6.57 for still points), and the default run spends the time saved on
+# planner steps, which buy more success there (README, the ceiling ladder); goal and object are not checked below 7,000
 LAYOUT_STEPS = {"spatial": 750, "goal": 750, "object": 750, "long": 1500}
-MOTION_STEPS = {"spatial": 7000, "goal": 7000, "object": 7000, "long": 14000}
+MOTION_STEPS = {"spatial": 3500, "goal": 7000, "object": 7000, "long": 14000}
 
 
 @dataclass
@@ -161,7 +163,7 @@ class TrainConfig:
     variant: str = "ssi"
     preset: str = "cpu"
     seed: int = 0
-    steps: int = 3000               # planner optimisation steps, batch 64
+    steps: int = 5000               # planner optimisation steps, batch 64
     batch: int = 64
     depth_steps: int = 500
     layout_steps: int | None = None # None: the suite's LAYOUT_STEPS, where held-out recall / precision of named
