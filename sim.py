@@ -1139,12 +1139,11 @@ class Env:
             return torch.tensor([xy[0] + offset[0] + off[0], xy[1] + offset[1] + off[1],
                                  surf + HALF[self._objs[src].kind] + margin + off[2]], dtype=torch.float64)
         p, _ = self._tool_pose()
-        if not (lifted and float((p[:2] - place_point()[:2]).norm()) < 0.015 and float(p[2]) < carry):
+        place = place_point()
+        if not (lifted and float((p[:2] - place[:2]).norm()) < 0.015 and float(p[2]) < carry):
             yield from self._go(rng, [p[0], p[1], carry], yaw, 1.0, tol=0.03, speed=0.6)
             place = place_point()
             yield from self._go(rng, [place[0], place[1], carry], yaw, 1.0, tol=0.015, speed=0.6)
-        else:
-            place = place_point()
         yield from self._go(rng, place, yaw, 1.0, tol=0.008, speed=0.35, max_steps=25)
         yield from self._wait(open_, 4)
         yield from self._go(rng, place + up, yaw, open_, tol=0.012, max_steps=12)

@@ -415,7 +415,7 @@ class OracleComposer:
         """The SSI of a labelled demonstration's frames ts."""
         lab, S = ep["labels"], ep["image_size"]
         depth_m = torch.stack([torch.stack([sim.decode_png(b) for b in lab["depth"][t]]) for t in ts]).float() / 1000
-        keep = torch.tensor([n in set(ep["objects"]) | {"gripper"} for n in lab["box_names"]])
+        keep = task_boxes(lab["box_names"], ep["objects"])
         ssi, pts = self._compose(depth_m, lab["boxes"][ts], (lab["box_valid"][ts] & keep).float(), generator)
         ssi["tracks"] = torch.stack([torch.stack([self._normalised(sim.episode_tracks(ep, t, v, pts[b, v],
                                                                                       self.horizon)[0], S)
@@ -424,11 +424,9 @@ class OracleComposer:
 
     def from_envs(self, envs: list, generators: list) -> dict:
         """The SSI of each env's current state (one task's envs, rendering), env i's points from generators[i]."""
-        labels, keep = [], None
-        for env in envs:
-            groups = env.label_groups()
-            labels.append(sim.frame_labels(env.model, env.data, env.renderer, env.cameras, groups))
-            keep = torch.tensor([n in set(env.task.objects) | {"gripper"} for n, _ in groups])
+        groups = envs[0].label_groups()
+        keep = task_boxes([n for n, _ in groups], envs[0].task.objects)
+        labels = [sim.frame_labels(env.model, env.data, env.renderer, env.cameras, groups) for env in envs]
         ssi, pts = self._compose(torch.stack([lb["depth"] for lb in labels]),
                                  torch.stack([lb["boxes"] for lb in labels]),
                                  torch.stack([lb["box_valid"] & keep for lb in labels]).float(), generators)
@@ -559,10 +557,15 @@ def layout_figures(model, test: dict, tc: TrainConfig, device) -> dict:
 # ICMP training data: windows of exact tracks from the labelled videos; frames, instruction and tracks only —
 # the actions are never read, so any embodiment's (or a human's) video can train it.
 
+def task_boxes(names: list[str], objects: list[str]) -> torch.Tensor:
+    """(K,) bool: which of the simulator's box groups `names` are the task's phrases LGOL is asked for."""
+    return torch.tensor([n in set(objects) | {"gripper"} for n in names])
+
+
 def gt_layout(ep: dict, ts: torch.Tensor) -> torch.Tensor:
     """The layout map the simulator's boxes give for the task's phrases: (t, V, 1, H, W)."""
     lab = ep["labels"]
-    keep = torch.tensor([n in set(ep["objects"]) | {"gripper"} for n in lab["box_names"]])
+    keep = task_boxes(lab["box_names"], ep["objects"])
     H = W = ep["image_size"]
     score = (lab["box_valid"][ts] & keep).float()
     return layout.layout_map(lab["boxes"][ts], score, H, W)
