@@ -7,7 +7,8 @@ Two halves:
    the instruction one more token. A [CLS] token, positional and modality-type encodings, a pre-norm Transformer on
    F.scaled_dot_product_attention; the CLS outputs of the To observation steps, each concatenated with the
    instruction feature and the normalised proprio, form the structured scene vector s_t of size
-   To·(width + width·[text_dim > 0] + d_p).
+   To·(width + width·[text_dim > 0] + d_p). With `keypoints` K > 0, a spatial softmax over each CNN's last-but-one
+   map adds K (x, y) keypoints per view and modality to s_t (the image encoder robomimic gives Diffusion Policy).
 2. Action diffusion. Diffusion Policy's ConditionalUnet1D (Conv1d–GroupNorm(8)–Mish, FiLM from [step embedding ‖ s_t])
    predicts the noise of a normalised (H, 7) action chunk; `NoiseScheduler` reproduces diffusers' DDPMScheduler /
    DDIMScheduler numbers with Diffusion Policy's settings (squaredcos_cap_v2, clip_sample, epsilon, fixed_small;
@@ -15,6 +16,7 @@ Two halves:
 
 Public API
     PlannerConfig.paper(**overrides) / PlannerConfig.cpu(**overrides); VARIANTS (switch sets for the experiments)
+    SpatialSoftmax(cin, k): (N, cin, S, S) -> (N, k, 2) expected keypoint coordinates in [-1, 1]; Mish()
     DAP(cfg): set_normalizer(actions, proprio, text), encode(obs) -> s_t, compute_loss(obs, actions) -> loss,
               predict_action(obs, num_steps=16, method="ddpm", generator=None) -> (B, H, 7) in real units
     NoiseScheduler(num_train_steps=100): alphas_cumprod, add_noise(x0, noise, t), sample(eps_fn, x_T, num_steps, ...)
@@ -83,6 +85,7 @@ class PlannerConfig:
     n_points: int = 64                   # tracked points per view
     track_horizon: int = 16              # H'
     grid: int = 8                        # n_h = n_w
+    keypoints: int = 0                   # K spatial-softmax keypoints per view and image modality; 0 = none
     width: int = 128
     layers: int = 7
     heads: int = 8
@@ -277,8 +280,38 @@ class _Conv1d(nn.Conv1d):
         return y.view(B, L, self.out_channels).transpose(1, 2)
 
 
+def _tanh_softplus(x: torch.Tensor) -> torch.Tensor:
+    """tanh(log(1 + e^x)) = n / (n + 2) with n = e^x (e^x + 2); x is clamped at 20, where it is 1 in float32."""
+    e = torch.exp(x.clamp(max=20))
+    n = e * (e + 2)
+    return n / (n + 2)
+
+
+class _MishFunction(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x):
+        t = _tanh_softplus(x)
+        ctx.save_for_backward(x, t)
+        return x * t
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, t = ctx.saved_tensors
+        return grad * (t + x * torch.sigmoid(x) * (1 - t * t))
+
+
+class Mish(nn.Module):
+    """nn.Mish, x·tanh(softplus(x)), in elementwise ops with its derivative written out: on this CPU aten::mish is
+    ~4× slower forward and ~2× backward, and Mish is the largest cost of the U-Net after its matrix products."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled() and x.requires_grad:
+            return _MishFunction.apply(x)
+        return x * _tanh_softplus(x)     # plain ops, which torch.jit.trace records
+
+
 def _conv_block(cin: int, cout: int, k: int) -> nn.Sequential:
-    return nn.Sequential(_Conv1d(cin, cout, k, padding=k // 2), nn.GroupNorm(8, cout), nn.Mish())
+    return nn.Sequential(_Conv1d(cin, cout, k, padding=k // 2), nn.GroupNorm(8, cout), Mish())
 
 
 class _CondResBlock(nn.Module):
@@ -287,7 +320,7 @@ class _CondResBlock(nn.Module):
     def __init__(self, cin: int, cout: int, cond_dim: int, k: int):
         super().__init__()
         self.block1, self.block2 = _conv_block(cin, cout, k), _conv_block(cout, cout, k)
-        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * cout))
+        self.film = nn.Sequential(Mish(), nn.Linear(cond_dim, 2 * cout))
         self.residual = _Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
 
     def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
@@ -302,7 +335,7 @@ class ConditionalUnet1D(nn.Module):
     def __init__(self, action_dim: int, cond_dim: int, down_dims: tuple, kernel_size: int, step_embed_dim: int):
         super().__init__()
         d = step_embed_dim
-        self.step_emb = nn.Sequential(_SinusoidalEmb(d), nn.Linear(d, 4 * d), nn.Mish(), nn.Linear(4 * d, d))
+        self.step_emb = nn.Sequential(_SinusoidalEmb(d), nn.Linear(d, 4 * d), Mish(), nn.Linear(4 * d, d))
         c, k = d + cond_dim, kernel_size
         dims = [action_dim, *down_dims]
         pairs = list(zip(dims[:-1], dims[1:]))
@@ -361,6 +394,24 @@ def _cnn(cin: int, in_size: int, grid: int, base: int, width: int) -> nn.Sequent
     return nn.Sequential(*layers[:-1])
 
 
+class SpatialSoftmax(nn.Module):
+    """(N, C, S, S) -> (N, K, 2): the expected (x, y) in [-1, 1] of K learnt feature maps, each a softmax over the
+    cells (Finn et al. 2016; robomimic's and Diffusion Policy's image encoders). A grid token says which cell holds an
+    object; a keypoint is a continuous coordinate the U-Net reads directly."""
+
+    def __init__(self, cin: int, k: int):
+        super().__init__()
+        self.proj = nn.Conv2d(cin, k, 1)
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        N, _, S, _ = x.shape
+        attn = torch.softmax(self.proj(x).flatten(2) / self.log_temperature.exp(), dim=-1)    # (N, K, S²)
+        r = torch.linspace(-1, 1, S, device=x.device, dtype=x.dtype)
+        xy = torch.stack([r.repeat(S), r.repeat_interleave(S)], dim=-1)                     # (S², 2) row-major
+        return attn @ xy
+
+
 class _Block(nn.Module):
     """Pre-norm transformer block on F.scaled_dot_product_attention."""
 
@@ -409,6 +460,11 @@ class DAP(nn.Module):
             # one MLP shared by all views: a cell's features of all modalities, concatenated, -> one token
             self.token_mlp = nn.Sequential(nn.LayerNorm(n_img * f), nn.Linear(n_img * f, w), nn.GELU(), nn.Linear(w, w))
             self.spatial_pos = nn.Parameter(torch.randn(V * g * g, w) * 0.02)   # per (view, cell)
+        if cfg.keypoints:
+            # read off each CNN's last-but-one map (2·grid per side), straight into s_t beside proprio: robomimic
+            # conditions Diffusion Policy on such keypoints, as the state rung on object positions
+            self.keypoint_heads = nn.ModuleList([SpatialSoftmax(cnn[-1].in_channels, cfg.keypoints) for cnn in
+                                                 (self.rgb_cnn, self.depth_cnn, self.layout_cnn) if cnn is not None])
         if cfg.use_tracks:
             self.track_mlp = nn.Sequential(nn.Linear(2 * cfg.track_horizon, w), nn.GELU(), nn.Linear(w, w))
             self.track_view = nn.Parameter(torch.randn(V, w) * 0.02)            # the start point carries position
@@ -444,8 +500,9 @@ class DAP(nn.Module):
     @property
     def s_dim(self) -> int:
         c = self.cfg
+        n_img = c.use_rgb + c.use_depth + c.use_layout
         return c.n_obs_steps * (c.width + (c.width if c.text_dim else 0) + c.proprio_dim
-                                + (c.state_dim + c.width if c.state_dim else 0))
+                                + (c.state_dim + c.width if c.state_dim else 0) + 2 * c.keypoints * c.views * n_img)
 
     # ---- normaliser
     @torch.no_grad()
@@ -525,12 +582,15 @@ class DAP(nn.Module):
         c = self.cfg
         To, w = c.n_obs_steps, c.width
         B = obs[next(iter(self.expected_shapes()))].shape[0]
-        feats = []
+        feats, keypoints = [], []
         for key, cnn, size in [("rgb", self.rgb_cnn, c.image_size), ("depth", self.depth_cnn, c.depth_size),
                                ("layout", self.layout_cnn, c.layout_size)]:
             if cnn is not None:
                 x = _resize(obs[key].flatten(0, 2).float(), size)
-                feats.append(cnn(_with_coords(x * 2 - 1 if key == "rgb" else x)))   # RGB to [-1, 1] (Diffusion Policy)
+                x = cnn[:-1](_with_coords(x * 2 - 1 if key == "rgb" else x))      # RGB to [-1, 1] (Diffusion Policy)
+                if c.keypoints:
+                    keypoints.append(self.keypoint_heads[len(feats)](x).reshape(B, To, -1))
+                feats.append(cnn[-1](x))
         tokens = []
         if feats:
             f = torch.cat(feats, dim=1).flatten(2).transpose(1, 2)               # (B·To·V, g², n·w)
@@ -557,7 +617,7 @@ class DAP(nn.Module):
             state = obs["state"].float() * self.state_scale + self.state_offset
             both = torch.cat([state, proprio], dim=-1) if c.proprio_dim else state
             s = torch.cat([s, state, self.state_mlp(both)], dim=-1)
-        return s.reshape(B, -1)
+        return torch.cat([s, *keypoints], dim=-1).reshape(B, -1)
 
     # ---- diffusion
     def forward(self, obs: dict, actions: torch.Tensor) -> torch.Tensor:

@@ -1509,7 +1509,8 @@ def train_config(a) -> tuple[TrainConfig, dict]:
     if a.state_shift is not None:
         tc.state_shift = a.state_shift
     cfgs = module_configs(tc)
-    chosen = {k: v for k, v in (("down_dims", a.unet), ("grid", a.grid), ("lr", a.lr)) if v}
+    chosen = {k: v for k, v in (("down_dims", a.unet), ("grid", a.grid), ("keypoints", a.keypoints), ("lr", a.lr))
+              if v}
     if chosen:
         cfgs["planner"] = planner.PlannerConfig(**{**asdict(cfgs["planner"]), **chosen})
     return tc, cfgs
@@ -1669,7 +1670,8 @@ def eval_info(result: dict) -> dict:
 # may be stopped and resumed at any cell, and every cell says how many training seeds and rollouts it holds.
 
 SETTING = ("suite", "variant", "robot", "tasks", "demos", "steps", "batch", "lr", "preset", "actions", "unet",
-           "grid", "shift", "state_shift", "sampler", "action_steps", "perception")   # a row's tags read in this order
+           "grid", "keypoints", "shift", "state_shift", "sampler", "action_steps",
+           "perception")   # a row's tags read in this order
 
 
 def unet_name(down_dims) -> str:
@@ -1691,8 +1693,8 @@ def result_setting(tc: TrainConfig, pcfg, sampler: str | None = None, action_ste
     """The setting of a run evaluated with `sampler` and `action_steps` (default: the run's own)."""
     st = {"suite": tc.suite, "variant": tc.variant, "robot": tc.robot, "tasks": len(task_indices(tc.suite, tc.tasks)),
           "demos": tc.demos, "steps": tc.steps, "batch": tc.batch, "lr": pcfg.lr, "preset": tc.preset,
-          "actions": tc.actions, "unet": unet_name(pcfg.down_dims), "grid": pcfg.grid, "shift": tc.shift,
-          "state_shift": tc.state_shift,
+          "actions": tc.actions, "unet": unet_name(pcfg.down_dims), "grid": pcfg.grid, "keypoints": pcfg.keypoints,
+          "shift": tc.shift, "state_shift": tc.state_shift,
           "sampler": sampler or tc.sampler, "action_steps": action_steps or pcfg.n_action_steps,
           "perception": perception_name(tc)}
     return {k: st[k] for k in SETTING}
@@ -1723,6 +1725,7 @@ def write_result(result: dict, folder: str = "results") -> str:
 
 TAG_NAMES = {"tasks": lambda v: f"{v} task{'s' * (v != 1)}", "demos": "{} demos", "steps": "{} steps", "batch": "batch {}",
              "lr": "lr {:g}", "preset": "{} preset", "robot": "{}", "unet": "{} unet", "grid": "{0}×{0} grid",
+             "keypoints": "{} keypoints",
              "sampler": "{} sampler", "action_steps": "{} actions per chunk", "actions": "{} actions"}
 
 
@@ -1739,8 +1742,8 @@ def setting_tags(setting: dict) -> dict[str, str]:
 
 # what a variant never reads, so that it does not tag its rows: replay trains and samples nothing, state reads no
 # image, and only state reads the state shift
-UNREAD = {"replay": ("steps", "batch", "lr", "preset", "actions", "unet", "grid", "shift", "state_shift", "sampler",
-                     "action_steps"),
+UNREAD = {"replay": ("steps", "batch", "lr", "preset", "actions", "unet", "grid", "keypoints", "shift", "state_shift",
+                     "sampler", "action_steps"),
           "state": ("shift",)}
 
 
@@ -2020,6 +2023,7 @@ def cmd_protocol(a) -> int:
             args += ["--tasks", str(a.tasks)] if a.tasks else []
             args += ["--unet", unet_name(a.unet)] if a.unet else []
             args += ["--grid", str(a.grid)] if a.grid else []
+            args += ["--keypoints", str(a.keypoints)] if a.keypoints else []
             args += ["--lr", f"{a.lr:g}"] if a.lr else []
             tc, cfgs = train_config(build_parser().parse_args(args))
             setting = result_setting(tc, cfgs["planner"])   # what its eval will write
@@ -2254,6 +2258,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--lr", type=_lr, default=None, help="the planner's peak learning rate (default: the preset's)")
     q.add_argument("--grid", type=_positive, default=None, help="the planner's n×n spatial tokens per view and "
                                                                  "modality (default: the preset's, cpu 4, paper 8)")
+    q.add_argument("--keypoints", type=_positive, default=None,
+                   help="K spatial-softmax keypoints per view and image modality, read straight into the U-Net's "
+                        "condition (default: none)")
     q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS,
                    help="what the planner predicts: the tool positions the demonstrations commanded (default), "
                         "their delta actions, or the positions relative to the tool when the chunk is planned")
@@ -2302,6 +2309,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--preset", default="cpu", choices=PRESETS)
     q.add_argument("--unet", type=_unet, default=None, help="planner U-Net channels per level (default: the preset's)")
     q.add_argument("--grid", type=_positive, default=None, help="planner tokens per view side (default: the preset's)")
+    q.add_argument("--keypoints", type=_positive, default=None, help="planner keypoints (default: none)")
     q.add_argument("--lr", type=_lr, default=None, help="planner peak learning rate (default: the preset's)")
     q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS)
     q.add_argument("--device", default="cpu")

@@ -1321,6 +1321,29 @@ def test_planner_conv1d_as_a_product_equals_torch_conv1d(cin, cout, k, stride, p
 
 
 # ------------------------------------------------------------------------------------------------------- scheduler
+def test_planner_mish_equals_torch_mish_in_value_and_gradient():
+    x = torch.cat([torch.linspace(-60, 60, 241), torch.randn(1000) * 4]).double().requires_grad_()
+    w = torch.randn_like(x)
+    (planner.Mish()(x) * w).sum().backward()
+    ours, x.grad = x.grad, None
+    (F.mish(x) * w).sum().backward()
+    assert torch.allclose(ours, x.grad, atol=1e-10)
+    with torch.no_grad():   # the path sampling and traces take
+        assert torch.allclose(planner.Mish()(x), F.mish(x), atol=1e-10)
+
+
+def test_planner_spatial_softmax_finds_a_bright_spot_between_cells():
+    S = 16
+    ys, xs = torch.meshgrid(torch.arange(S).float(), torch.arange(S).float(), indexing="ij")
+    spot = torch.exp(-((xs - 10.5) ** 2 + (ys - 3.0) ** 2))[None, None]    # peak between two columns, one row
+    head = planner.SpatialSoftmax(1, 1)
+    with torch.no_grad():
+        head.proj.weight.fill_(50.0), head.proj.bias.zero_()
+        xy = head(spot)[0, 0]
+    step = 2 / (S - 1)   # [-1, 1] over the cell centres
+    assert torch.allclose(xy, torch.tensor([-1 + 10.5 * step, -1 + 3.0 * step]), atol=0.02)
+
+
 def test_planner_scheduler_matches_diffusers_numbers():
     sch = planner.NoiseScheduler(100)
     acp = sch.alphas_cumprod
@@ -1983,9 +2006,9 @@ def test_ssi_resumed_planner_matches_an_uninterrupted_one_bit_for_bit(_ssi_tiny_
     assert same(straight, resumed)
 
 
-def test_ssi_train_unet_grid_and_lr_flags_are_stored_with_the_run_and_rebuilt(_ssi_tiny_run):
+def test_ssi_train_unet_grid_keypoints_and_lr_flags_are_stored_with_the_run_and_rebuilt(_ssi_tiny_run):
     r = _cli(["train", *TINY, "--variant", "dp", "--steps", "5", "--unet", "16-32", "--grid", "8", "--shift", "0",
-              "--lr", "3e-3", "--out", "runs/tiny-u"], _ssi_tiny_run)
+              "--lr", "3e-3", "--keypoints", "4", "--out", "runs/tiny-u"], _ssi_tiny_run)
     assert r.returncode == 0, r.stderr[-3000:]
     run = str(_ssi_tiny_run / "runs" / "tiny-u")
     tc, cfgs = ssi.load_config(run)
@@ -1995,8 +2018,10 @@ def test_ssi_train_unet_grid_and_lr_flags_are_stored_with_the_run_and_rebuilt(_s
     model.load_state_dict(ssi.load_file(os.path.join(run, "planner.pt")))   # as eval loads it
     assert len(model.unet.down) == 2
     assert ssi.unet_name(model.cfg.down_dims) == "16-32" != ssi.default_setting("goal", "dp")["unet"]
+    assert model.cfg.keypoints == 4 and len(model.keypoint_heads) == 1   # dp: RGB only
     setting = ssi.result_setting(tc, cfgs["planner"])   # what its eval records: a row of its own
     assert setting["lr"] == 3e-3 and ssi.setting_tags(setting)["lr"] == "lr 0.003"
+    assert ssi.setting_tags(setting)["keypoints"] == "4 keypoints"
 
 
 def test_ssi_protocol_skips_a_cell_eval_has_measured(_ssi_tiny_run):
