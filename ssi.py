@@ -1861,6 +1861,39 @@ def headline_row(cells: dict) -> str | None:
     return max(sorted(set(rows)), key=rollouts) if rows else None
 
 
+LADDER = ("replay", "state", "oracle", "ssi", "ssi-only", "dp")   # the ceiling ladder, top rung first
+
+
+def ladder_table(cells: dict, suite: str = "spatial", long_steps: int = 10000) -> str | None:
+    """Markdown: the ceiling ladder on all of a suite's tasks, at the default planner budget and at `long_steps` —
+    each rung's success, its failures by kind (Outcome) and its paired difference to the nearest rung above it over
+    the rollouts both share (training seed, evaluation seed, task and initial state). replay is not paired: it
+    starts from the demonstrations' own initial states, not the held-out ones. None if the suite has no rung."""
+    default = default_setting(suite, "ssi")["steps"]
+    lines = ["| budget | rung | success | failed: lifted its object / another / nothing | against the rung above |",
+             "|---|---|---|---|---|"]
+    for budget, tag in ((f"default ({default:,} steps)", ""), (f"{long_steps:,} steps", f"{long_steps} steps")):
+        above = None
+        for v in LADDER:
+            seeds = cells.get((tag, v, suite))
+            if not seeds or (v == "replay" and tag):   # replay trains nothing: one row
+                continue
+            m, sd, n, rollouts = cell_stats(list(seeds.values()))
+            found = [r for e in seeds.values() for r in e.values()]
+            kinds = [sum(o.get(k, 0) for r in found for o in r.get("outcomes", {}).values())
+                     for k in Outcome.KINDS[1:4]]
+            pooled = {"rollouts": {f"{s}/{e}/{t}": w for s, es in seeds.items() for e, r in es.items()
+                                   for t, w in r["rollouts"].items()}}
+            against = "—"
+            if above is not None:
+                p = paired_difference(pooled, above[1])
+                against = f"{100 * p['diff']:+.1f} ± {100 * p['paired_se']:.1f} against {above[0]} ({p['rollouts']})"
+            lines.append(f"| {budget} | {v} | {m:.1f}{f' ± {sd:.1f}' if n > 1 else ''} (n={n}, {rollouts} "
+                         f"rollouts) | {' / '.join(map(str, kinds))} | {against} |")
+            above = None if v == "replay" else (v, pooled)
+    return "\n".join(lines) if len(lines) > 2 else None
+
+
 def results_page(folder: str = "results") -> str:
     """RESULTS.md: the table of every result, the headline comparison with the paper, and the spatial suite task
     by task — all computed from folder/*.json."""
@@ -1883,6 +1916,11 @@ def results_page(folder: str = "results") -> str:
                   f"Headline ({head or 'defaults'}): averaged over the four suites, "
                   + ", ".join(f"{v} {x:.1f}%" for v, x in m.items()) + " — the paper: "
                   + ", ".join(f"{v} {PAPER[v]:.1f}" for v in m) + ".", ""]
+    ladder = ladder_table(cells)
+    if ladder is not None:
+        parts += ["## The ceiling ladder (spatial, all ten tasks)", "", "Each rung's failures by what the rollout "
+                  "lifted; its paired difference (± standard error, over the rollouts in brackets) to the nearest "
+                  "rung above it that has run on the same held-out initial states.", "", ladder, ""]
     parts += ["## Every setting", "", results_table(folder), "",
               "## Spatial, task by task", "", results_table(folder, by_task="spatial"), ""]
     return "\n".join(parts)

@@ -2287,6 +2287,25 @@ def test_ssi_results_page_and_chart_from_a_headline_setting(tmp_path):
     assert img.shape == (300, 120 * 6 + 60, 3) and (img != 255).any()
 
 
+def test_ssi_ladder_pairs_each_rung_with_the_nearest_rung_above(tmp_path):
+    t = sim.SUITES["spatial"][0].name
+    for variant, won, steps, kinds in (("replay", "1111", 5000, {}), ("state", "1111", 5000, {}),
+                                       ("oracle", "1100", 5000, {"lifted its object": 1, "lifted nothing": 1}),
+                                       ("dp", "1000", 5000, {}), ("state", "1110", 10000, {}),
+                                       ("ssi", "0110", 10000, {"lifted another object": 1})):
+        r = _result(suite="spatial", variant=variant, steps=steps, rollouts={t: won})
+        ssi.write_result({**r, "outcomes": {t: {"success": won.count("1"), **kinds}}}, str(tmp_path))
+    rows = ssi.ladder_table(ssi.result_cells(ssi.load_results(str(tmp_path)))).splitlines()[2:]
+    assert rows == ["| default (5,000 steps) | replay | 100.0 (n=1, 4 rollouts) | 0 / 0 / 0 | — |",
+                    "| default (5,000 steps) | state | 100.0 (n=1, 4 rollouts) | 0 / 0 / 0 | — |",
+                    "| default (5,000 steps) | oracle | 50.0 (n=1, 4 rollouts) | 1 / 0 / 1 | -50.0 ± 28.9 against state (4) |",
+                    "| default (5,000 steps) | dp | 25.0 (n=1, 4 rollouts) | 0 / 0 / 0 | -25.0 ± 25.0 against oracle (4) |",
+                    "| 10,000 steps | state | 75.0 (n=1, 4 rollouts) | 0 / 0 / 0 | — |",
+                    "| 10,000 steps | ssi | 50.0 (n=1, 4 rollouts) | 0 / 1 / 0 | -25.0 ± 25.0 against state (4) |"]
+    assert "## The ceiling ladder" in ssi.results_page(str(tmp_path))
+    assert ssi.ladder_table(ssi.result_cells(ssi.load_results(str(tmp_path))), suite="goal") is None
+
+
 def test_ssi_results_md_is_what_table_markdown_prints():
     """RESULTS.md is generated: regenerate it with python ssi.py table --markdown > RESULTS.md."""
     with open(os.path.join(ROOT, "RESULTS.md")) as f:
