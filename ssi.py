@@ -1809,6 +1809,12 @@ def cell_stats(evals: list[dict]) -> tuple[float, float, int, int]:
     return m, sd, len(xs), sum(len(r["tasks"]) * r["episodes"] for e in evals for r in e.values())
 
 
+def cell_text(evals: list[dict]) -> str:
+    """One cell as the tables print it, e.g. '52.2 ± 3.4 (n=3, 1800 rollouts)'."""
+    m, sd, n, rollouts = cell_stats(evals)
+    return f"{m:.1f}{f' ± {sd:.1f}' if n > 1 else ''} (n={n}, {rollouts} rollouts)"
+
+
 def results_table(folder: str = "results", by_task: str | None = None) -> str:
     """Markdown: success per (setting, variant) row and suite, mean ± sd over training seeds, each training seed
     pooled over its evaluation seeds' rollouts; the mean over the four suites where a row has all four, beside the
@@ -1842,9 +1848,8 @@ def results_table(folder: str = "results", by_task: str | None = None) -> str:
             if not evals:
                 row.append("—")
                 continue
-            m, sd, n, rollouts = cell_stats(evals)
-            means.append(m)
-            row.append(f"{m:.1f}{f' ± {sd:.1f}' if n > 1 else ''} (n={n}, {rollouts} rollouts)")
+            means.append(cell_stats(evals)[0])
+            row.append(cell_text(evals))
         if four:
             row.append(f"**{sum(means) / 4:.1f}**" if len(means) == 4 else "—")
             row.append(f"{PAPER[v]:.1f}" if v in PAPER and len(means) == 4 else "—")
@@ -1872,13 +1877,13 @@ def ladder_table(cells: dict, suite: str = "spatial", long_steps: int = 10000) -
     default = default_setting(suite, "ssi")["steps"]
     lines = ["| budget | rung | success | failed: lifted its object / another / nothing | against the rung above |",
              "|---|---|---|---|---|"]
-    for budget, tag in ((f"default ({default:,} steps)", ""), (f"{long_steps:,} steps", f"{long_steps} steps")):
+    for budget, tag in ((f"default ({default:,} steps)", ""), (f"{long_steps:,} steps",
+                                                              TAG_NAMES["steps"].format(long_steps))):
         above = None
         for v in LADDER:
             seeds = cells.get((tag, v, suite))
             if not seeds or (v == "replay" and tag):   # replay trains nothing: one row
                 continue
-            m, sd, n, rollouts = cell_stats(list(seeds.values()))
             found = [r for e in seeds.values() for r in e.values()]
             kinds = [sum(o.get(k, 0) for r in found for o in r.get("outcomes", {}).values())
                      for k in Outcome.KINDS[1:4]]
@@ -1888,8 +1893,8 @@ def ladder_table(cells: dict, suite: str = "spatial", long_steps: int = 10000) -
             if above is not None:
                 p = paired_difference(pooled, above[1])
                 against = f"{100 * p['diff']:+.1f} ± {100 * p['paired_se']:.1f} against {above[0]} ({p['rollouts']})"
-            lines.append(f"| {budget} | {v} | {m:.1f}{f' ± {sd:.1f}' if n > 1 else ''} (n={n}, {rollouts} "
-                         f"rollouts) | {' / '.join(map(str, kinds))} | {against} |")
+            lines.append(f"| {budget} | {v} | {cell_text(list(seeds.values()))} | {' / '.join(map(str, kinds))} | "
+                         f"{against} |")
             above = None if v == "replay" else (v, pooled)
     return "\n".join(lines) if len(lines) > 2 else None
 
