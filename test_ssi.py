@@ -1,4 +1,5 @@
-"""SSI-Policy tests: one file, one section per module (sim, labels, depth, layout, motion, planner, ssi)."""
+"""SSI-Policy tests: one file, one section per module (sim, labels, depth, layout, motion, planner, ssi,
+libero_env)."""
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported anywhere
@@ -23,6 +24,7 @@ import torch.nn.functional as F
 
 import depth
 import layout
+import libero_env
 import motion
 import planner
 import sim
@@ -2400,3 +2402,60 @@ def test_ssi_target_actions_replay_the_expert_and_hold_past_the_end():
         _, chunk = ssi.planner_batch(c, last, pcfg, tc, torch.Generator(), "cpu", augment=False)
         assert torch.allclose(chunk[0, pcfg.n_obs_steps:, :3], held.expand(pcfg.horizon - pcfg.n_obs_steps, 3))
         assert chunk[0, pcfg.n_obs_steps:, 3:6].abs().max() == 0
+
+
+# ==============================================================================================================
+# libero_env
+
+# The optional real-LIBERO backend: without LIBERO only its import and input checks run; with it (the venv of
+# requirements-libero.txt) one cheap episode: task records, observation layout, lazy frames, the expert's success.
+
+
+def test_libero_env_imports_without_libero_and_names_the_valid_suites():
+    assert libero_env.SUITES == ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+    assert libero_env.PROPRIO_DIM == 17 and libero_env.STATE_DIM == 9 * libero_env.STATE_OBJECTS
+    for call in (lambda: libero_env.make_env("libero_nope", 0), lambda: libero_env.tasks("libero_nope")):
+        with pytest.raises(ValueError, match="unknown suite 'libero_nope'; valid: libero_spatial, libero_object"):
+            call()
+
+
+def test_libero_env_task_records():
+    pytest.importorskip("libero")
+    spatial, obj = libero_env.tasks("libero_spatial"), libero_env.tasks("spatial")
+    assert spatial is obj and len(spatial) == 10 and len({t.name for t in spatial}) == 10
+    assert spatial[0].name == "black_bowl_between_plate_ramekin_on_plate"
+    assert spatial[0].objects == ["black bowl", "plate"]
+    assert spatial[0].goal == [["on", "akita_black_bowl_1", "plate_1"]]
+    assert libero_env.tasks("libero_object")[0].objects == ["alphabet soup", "basket"]
+    assert {"libero_object_swap", "libero_spatial_lan"} <= set(libero_env.suites())
+    with pytest.raises(ValueError, match="unknown libero_spatial task 10; valid: 0-9"):
+        libero_env.make_env("libero_spatial", 10)
+
+
+def test_libero_env_observation_step_and_expert_episode():
+    """Spatial task 0 from LIBERO's init state 0: the sim.py observation layout, frames rendered only when read
+    (upright 2-view uint8), clipped actions and refused NaNs, and the scripted expert's success within the limit."""
+    pytest.importorskip("libero")
+    env = libero_env.make_env("libero_spatial", 0, image_size=64)
+    try:
+        obs, info = env.reset(options={"init_state": 0})
+        assert set(obs) == {"rgb", "proprio", "instruction"} and not info["success"]
+        assert obs["instruction"] == env.task.instruction and env.cameras == ["agentview", "eye_in_hand"]
+        assert obs["proprio"].shape == (17,) and obs["proprio"].dtype == torch.float32
+        assert 0.0 < float(obs["proprio"][9]) < 0.09                       # the open gripper, in metres
+        assert not dict.__contains__(obs, "rgb")                           # nothing rendered yet
+        rgb = obs["rgb"]
+        assert rgb.shape == (2, 64, 64, 3) and rgb.dtype == torch.uint8 and rgb.float().std() > 10
+        assert env.state().shape == (libero_env.STATE_DIM,) and "akita_black_bowl_1" in env.object_positions()
+        with pytest.raises(ValueError, match="non-finite"):
+            env.step([0, 0, float("nan"), 0, 0, 0, -1])
+        obs, reward, terminated, truncated, info = env.step(torch.tensor([5.0, 0, 0, 0, 0, 0, -1]))   # clipped
+        assert reward == 0.0 and not terminated and not truncated and info["is_success"] is False
+        env.reset(options={"init_state": 0})
+        while True:
+            obs, reward, terminated, truncated, info = env.step(env.expert_action())
+            if terminated or truncated:
+                break
+        assert info["success"] and terminated and reward == 1.0 and env._t < env.max_steps
+    finally:
+        env.close()

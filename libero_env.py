@@ -1,0 +1,777 @@
+"""libero_env.py — the real LIBERO benchmark behind the interface of the project's simulator (sim.py).
+
+The paper evaluates SSI-Policy on LIBERO (Liu et al., 2023): a Panda arm in robosuite, four suites of ten
+language-conditioned tasks (libero_spatial, libero_object, libero_goal, libero_10), each task with 50 fixed initial
+states. The evaluation protocol is ATM's (Wen et al., 2024): episode i of a task starts from initial state i and
+fails if the task is not done within 600 control steps. This module is an optional backend that offers those tasks
+(and LIBERO-PRO's perturbed suites, which share LIBERO's benchmark dict) through the same environment interface as
+sim.py, plus a scripted expert that reads privileged object poses to record demonstrations.
+
+LIBERO and robosuite are imported inside the functions that need them, so this module imports without them; they
+live in their own environment (requirements-libero.txt: LIBERO pins mujoco 3.17, the project mujoco 4).
+
+Control is LIBERO's own (robosuite OSC_POSE, delta, 20 Hz): an action is [dx, dy, dz, droll, dpitch, dyaw, gripper]
+in [-1, 1], scaled to 0.05 m and 0.5 rad per step (rotation = world-frame axis-angle), gripper -1 open / +1 close.
+Out-of-range entries are CLIPPED to [-1, 1]; NaN/inf entries are REFUSED with ValueError. A NaN state ends the
+episode as a failure (terminated, info["unstable"] = True). Success is LIBERO's goal check (env.check_success()).
+
+Observation: {"rgb": (V, H, W, 3) uint8, upright, views agentview and eye_in_hand ((0, H, W, 3) when render=False),
+"proprio": (PROPRIO_DIM,) float32, "instruction": str}, an `Observation` dict that renders its frames when "rgb" is
+first read, of the state it was made in, so steps whose frames nobody reads render nothing. Frames come from a
+mujoco.Renderer on robosuite's model (upright as MuJoCo renders them; LIBERO's own camera observations are upside
+down), with shadows, reflections and multisampling off (LiberoConfig) to halve the cost of its 726k-vertex scenes.
+Proprio, as in sim.py: tool (grip site) position (3), its rotation matrix columns 0-1 (6), gripper opening in metres
+(1), the 7 arm joint positions (7) -> PROPRIO_DIM = 17.
+Privileged state (env.state()): per movable object in LIBERO's object order its body position (3) and rotation
+columns 0-1 (6), zero-padded to STATE_OBJECTS = 12 objects -> STATE_DIM = 108.
+
+Initial states: reset(options={"init_state": i}) starts from LIBERO's fixed state i (evaluation); reset(seed=s)
+draws a fresh placement from the task's BDDL regions (demonstrations: LIBERO's samplers, seeded per task and seed,
+so they differ from the 50 evaluation states). Either way the scene then settles for a few zero-action steps, as
+LIBERO's evaluation does, before step 0.
+
+Public API
+    SUITES: the four LIBERO suites;  suites() -> every suite of the benchmark dict (LIBERO-PRO's included)
+    tasks(suite) -> list[LiberoTask] (.name short slug, .instruction, .objects phrases, .goal, .index)
+    ROBOTS = ("panda",);  CAMERAS;  PROPRIO_DIM = 17;  STATE_DIM = 108;  LiberoConfig
+    env = make_env(suite, task, robot="panda", image_size=128, seed=0, render=True, cameras=None, max_steps=None)
+    obs, info = env.reset(seed=None, options=None);  obs, reward, terminated, truncated, info = env.step(action)
+    env.expert_action() -> (7,) float32;  env.replan_expert();  env.success() -> bool;  env.proprio() -> (17,)
+    env.state() -> (STATE_DIM,) float32;  env.object_positions() -> name -> xyz (3,) float64;  env.close()
+    env.suite, env.task, env.robot, env.cameras, env.image_size, env.max_steps, env.n_init_states
+    expert_stats(suite, tasks=None, episodes=5, init_states=False) -> task name -> {success, mean_steps, max_steps}
+    command line: python libero_env.py libero_object --episodes 5 [--tasks 0 3] [--init-states]
+
+Example
+    env = make_env("libero_spatial", 0, render=False)
+    obs, info = env.reset(options={"init_state": 0})
+    while True:
+        obs, reward, terminated, truncated, info = env.step(env.expert_action())
+        if terminated or truncated:
+            break
+    print(info["success"], obs["proprio"].shape)      # True torch.Size([17])
+"""
+import math
+import os
+import random
+import re
+import time
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco
+import torch
+
+SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+ALIASES = {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal", "long": "libero_10"}
+ROBOTS = ("panda",)            # LIBERO mounts only the Panda (its MountedPanda)
+CAMERAS = {"agentview": "agentview", "eye_in_hand": "robot0_eye_in_hand"}   # our view name -> robosuite camera
+PROPRIO_DIM = 17
+STATE_OBJECTS = 12             # libero_10 has 8 movable objects, LIBERO-PRO adds one or two
+STATE_DIM = 9 * STATE_OBJECTS
+
+
+@dataclass
+class LiberoConfig:
+    cameras: tuple = ("agentview", "eye_in_hand")
+    max_steps: int = 600            # ATM's evaluation limit per episode
+    settle_steps: int = 5           # zero-action steps after a reset (LIBERO's evaluations wait 5-10 for objects to land)
+    shadows: bool = False           # rendering: off for cost (the scenes are 726k vertices)
+    reflections: bool = False
+    offsamples: int = 0             # multisampling of the offscreen buffer
+    # the scripted expert
+    gain: float = 10.0              # translation action per metre of error (0.5 of the error per step)
+    approach: float = 0.10          # hover this far above the grasp point before the descent
+    descend_speed: float = 0.3      # action cap of the descent: knocking a bowl off its perch costs the episode
+    tol: float = 0.005              # m, a waypoint is reached
+    close_steps: int = 15           # the Panda's fingers need ~12 steps to close on an object
+    open_steps: int = 10
+    max_grip: float = 0.075         # widest part the open fingers (8 cm) close across; wider objects: rim grasp
+    grasp_depth: float = 0.03       # how far below an object's top the fingers close (the fingertip pads are ~4 cm)
+    rim_depth: float = 0.02         # the same for a rim grasp
+    rim_inset: float = 0.012        # rim grasp point: this far inside the object's outer radius
+    lift: float = 0.10              # lift at least this much after the grasp
+    retries: int = 2                # grasps tried again when the object stayed behind
+    clearance: float = 0.06         # the carried object's bottom clears the target's top by this much
+    place_gap: float = 0.015        # release with the object's bottom this far above the target's surface
+    phase_steps: int = 80           # a waypoint not reached in this many steps is given up (the next phase starts)
+    fresh_seed_base: int = 1_000_003  # numpy seeds of fresh placements start here, away from the small seeds
+
+
+CFG = LiberoConfig()
+
+
+def _bad(what: str, value, choices) -> ValueError:
+    return ValueError(f"unknown {what} {value!r}; valid: {', '.join(str(c) for c in choices)}")
+
+
+# ---------------------------------------------------------------------------------------------- suites and tasks
+@dataclass
+class LiberoTask:
+    name: str              # short slug of the instruction, unique in its suite
+    instruction: str       # LIBERO's language
+    objects: list          # phrases of the task-relevant objects named in the instruction ("black bowl", "plate")
+    goal: list             # LIBERO's goal predicates, e.g. [["on", "akita_black_bowl_1", "plate_1"]]
+    index: int             # position in the suite
+    libero_name: str = ""  # LIBERO's own task name
+    bddl: str = ""         # path of the task's BDDL file
+
+
+_STOP = {"the", "a", "an", "pick", "up", "and", "place", "it", "put", "both", "of", "its"}
+_PHRASE = {"porcelain_mug": "white mug"}    # LIBERO categories the instructions name otherwise
+_TASKS: dict = {}
+
+
+def _benchmark():
+    try:
+        from libero.libero import benchmark
+    except ImportError as e:
+        raise ImportError("libero_env needs LIBERO: pip install -r requirements-libero.txt "
+                          "(in its own environment)") from e
+    return benchmark.get_benchmark_dict()
+
+
+def suites() -> list:
+    """Every suite name of LIBERO's benchmark dict: the four LIBERO suites first, then the rest (libero_90,
+    LIBERO-PRO's perturbed suites such as libero_object_swap, libero_spatial_lan, ...)."""
+    names = sorted(_benchmark())
+    return [s for s in SUITES if s in names] + [s for s in names if s not in SUITES]
+
+
+def _suite_name(suite: str) -> str:
+    suite = ALIASES.get(suite, suite)
+    if suite in SUITES:
+        return suite
+    try:
+        names = suites()
+    except ImportError:
+        raise _bad("suite", suite, list(SUITES) + list(ALIASES) + ["(LIBERO-PRO suites need the libero package)"])
+    if suite not in names:
+        raise _bad("suite", suite, names)
+    return suite
+
+
+def _slug(instruction: str) -> str:
+    return "_".join(w for w in re.findall(r"[a-z0-9]+", instruction.lower()) if w not in _STOP)
+
+
+def _span(words: set, tokens: list) -> str:
+    """The shortest run of instruction tokens that starts and ends with a name word and holds every name word
+    the instruction has ("white_yellow_mug" -> "yellow and white mug")."""
+    present = words & set(tokens)
+    best = None
+    for i, t in enumerate(tokens):
+        if t not in present:
+            continue
+        seen = set()
+        for j in range(i, len(tokens)):
+            seen |= {tokens[j]} & present
+            if seen == present:
+                if best is None or j - i < best[1] - best[0]:
+                    best = (i, j)
+                break
+    return " ".join(tokens[best[0]:best[1] + 1]) if best else ""
+
+
+def _phrase(name: str, instruction: str, instances: list) -> str:
+    """Human-readable phrase of a goal argument (an object instance or a region of one)."""
+    tokens = re.findall(r"[a-z0-9]+", instruction.lower())
+    base = max((i for i in instances if name == i or name.startswith(i + "_")), key=len, default=name)
+    category = re.sub(r"_\d+$", "", base)
+    if category in _PHRASE and _PHRASE[category] in instruction:
+        return _PHRASE[category]
+    words = {w for w in category.split("_") if not w.isdigit()}
+    phrase = _span(words, tokens)
+    if not phrase and base != name:    # a region of the table ("main_table_stove_front_region"): "front of the stove"
+        phrase = _span({w for w in name[len(base):].split("_") if w and w not in ("region", "side")}, tokens)
+    return phrase or category.replace("_", " ")
+
+
+def tasks(suite: str) -> list:
+    """The suite's tasks as LiberoTask records (parses the BDDL files; no simulation is built)."""
+    suite = _suite_name(suite)
+    if suite not in _TASKS:
+        from libero.libero import get_libero_path
+        from libero.libero.envs.bddl_utils import robosuite_parse_problem
+        s = _benchmark()[suite]()
+        out, seen = [], set()
+        for i in range(s.n_tasks):
+            t = s.get_task(i)
+            bddl = os.path.join(get_libero_path("bddl_files"), t.problem_folder, t.bddl_file)
+            p = robosuite_parse_problem(bddl)
+            instances = [n for group in (p["objects"], p["fixtures"]) for names in group.values() for n in names]
+            goal = [list(g) for g in p["goal_state"]]
+            args = list(dict.fromkeys(a for g in goal for a in g[1:]))
+            objects = list(dict.fromkeys(_phrase(a, t.language, instances) for a in args))
+            name = _slug(t.language)
+            if name in seen:
+                name = f"{name}_{i}"
+            seen.add(name)
+            out.append(LiberoTask(name, t.language, objects, goal, i, t.name, bddl))
+        _TASKS[suite] = out
+    return _TASKS[suite]
+
+
+_suite_tasks = tasks    # expert_stats' argument `tasks` shadows the function
+
+
+# ---------------------------------------------------------------------------------------------- rotations (torch)
+def _rot_z(yaw: float) -> torch.Tensor:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+# The Panda's grip site pointing straight down with its fingers closing along world y (LIBERO's start pose, level).
+_DOWN = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], dtype=torch.float64)
+
+
+def _rot_vec(R: torch.Tensor) -> torch.Tensor:
+    """(3, 3) rotation -> (3,) axis-angle, angle in [0, pi] (MuJoCo's conversions on the tensors' memory)."""
+    q = torch.zeros(4, dtype=torch.float64)
+    mujoco.mju_mat2Quat(q.numpy(), R.contiguous().flatten().numpy())
+    if q[0] < 0:
+        q = -q
+    w = torch.zeros(3, dtype=torch.float64)
+    mujoco.mju_quat2Vel(w.numpy(), q.numpy(), 1.0)
+    return w
+
+
+def _wrap_half(a: float) -> float:
+    """Angle modulo pi into [-pi/2, pi/2): two-finger grasps are symmetric under a half turn."""
+    return (a + math.pi / 2) % math.pi - math.pi / 2
+
+
+# ---------------------------------------------------------------------------------------------- environment
+class Observation(dict):
+    """What reset and step return: a dict whose "rgb" entry is rendered when first read, of the state the
+    observation was made in. Reading, iterating or copying it renders the frames once; they are then kept."""
+
+    def __init__(self, env: "LiberoEnv", qpos: torch.Tensor | None):
+        super().__init__()
+        self._env, self._qpos = env, qpos
+
+    def _pending(self) -> bool:
+        return self._qpos is not None and not dict.__contains__(self, "rgb")
+
+    def __missing__(self, key):
+        if key != "rgb" or self._qpos is None:
+            raise KeyError(key)
+        rgb = self._env._render(self._qpos)
+        self["rgb"] = rgb
+        return rgb
+
+    def __contains__(self, key) -> bool:
+        return dict.__contains__(self, key) or (key == "rgb" and self._pending())
+
+    def keys(self):
+        return list(dict.keys(self)) + (["rgb"] if self._pending() else [])
+
+    def __iter__(self):
+        return iter(self.keys())
+
+    def __len__(self) -> int:
+        return len(self.keys())
+
+    def get(self, key, default=None):
+        return self[key] if key in self else default
+
+    def items(self):
+        return [(k, self[k]) for k in self.keys()]
+
+    def values(self):
+        return [self[k] for k in self.keys()]
+
+    def copy(self) -> dict:
+        return dict(self.items())
+
+
+@dataclass
+class _Op:
+    """One pick-and-place of the expert: grasp obj, put it on / in target (a LIBERO goal predicate)."""
+    kind: str                      # "on" | "in"
+    obj: str
+    target: str
+    phase: int = 0
+    t: int = 0                     # steps spent in the phase
+    grasp: tuple = None            # (offset from the object's body origin in its frame (3,), yaw) chosen at phase 0
+    memo: dict = field(default_factory=dict)
+
+
+class LiberoEnv:
+    """One LIBERO task. Build with make_env(); the gym-style API is reset / step / expert_action / close."""
+
+    PHASES = ("above", "descend", "close", "lift", "carry", "lower", "open", "retreat", "done")
+
+    def __init__(self, suite: str, task: LiberoTask, robot: str, image_size: int, seed: int, render: bool,
+                 cameras: list, max_steps: int, cfg: LiberoConfig):
+        from libero.libero.envs.env_wrapper import ControlEnv
+        self.suite, self.task, self.robot, self.cfg = suite, task, robot, cfg
+        self.image_size, self.max_steps = image_size, max_steps
+        # ControlEnv, not OffScreenRenderEnv: that one always builds robosuite's renderer; we render ourselves
+        # (lazily). hard_reset=False keeps one model for the env's life, so a reset costs ~0.1 s and not a rebuild.
+        self._env = ControlEnv(bddl_file_name=task.bddl, robots=["Panda"], use_camera_obs=False,
+                               has_renderer=False, has_offscreen_renderer=False, hard_reset=False,
+                               ignore_done=True, horizon=10 ** 9)
+        self._raw = self._env.env
+        self.model, self.data = self._raw.sim.model._model, self._raw.sim.data._data
+        m = self.model
+        self.cameras = list(cameras) if render else []
+        self.renderer, self._view = None, None
+        if self.cameras:
+            m.vis.quality.offsamples = cfg.offsamples
+            m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), image_size)
+            m.vis.global_.offheight = max(int(m.vis.global_.offheight), image_size)
+            self.renderer = mujoco.Renderer(m, image_size, image_size)
+            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = cfg.shadows
+            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = cfg.reflections
+            self._view = mujoco.MjData(m)
+        self._rng = random.Random(seed)
+        self._init_states = None
+        self._t, self._ops = 0, None
+        self._boxes: dict = {}
+        self._parent = m.body_parentid.tolist()
+        self._geom_body = m.geom_bodyid.tolist()
+        robot0 = self._raw.robots[0]
+        self._site = int(robot0.eef_site_id)
+        self._arm = [int(i) for i in robot0._ref_joint_pos_indexes]
+        self._fingers = [int(i) for i in robot0._ref_gripper_joint_pos_indexes]
+        self._robot_bodies = {b for b in range(m.nbody)
+                              if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "").startswith(
+                                  ("robot0_", "gripper0_", "mount0_"))}
+        self._gripper_bodies = {b for b in range(m.nbody)
+                                if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "").startswith("gripper0_")}
+        self.movable = list(self._raw.objects_dict)   # LIBERO's movable objects, in its order
+        if len(self.movable) > STATE_OBJECTS:
+            raise ValueError(f"{task.name} has {len(self.movable)} movable objects; state() holds {STATE_OBJECTS}")
+
+    @property
+    def n_init_states(self) -> int:
+        return len(self._fixed_states())
+
+    def _fixed_states(self) -> torch.Tensor:
+        if self._init_states is None:
+            s = _benchmark()[self.suite]()
+            self._init_states = torch.as_tensor(s.get_task_init_states(self.task.index)).double()
+        return self._init_states
+
+    # ---------------------------------------------------------------- reset / step
+    def reset(self, seed: int = None, options: dict = None) -> tuple:
+        """options={"init_state": i}: LIBERO's fixed initial state i; else a fresh placement from the BDDL regions
+        drawn by seed (per task), or by the env's own stream without one -> (obs, info)."""
+        options = options or {}
+        unknown = set(options) - {"init_state"}
+        if unknown:
+            raise _bad("reset option", sorted(unknown)[0], ["init_state"])
+        if "init_state" in options:
+            i, states = options["init_state"], self._fixed_states()
+            if not isinstance(i, int) or isinstance(i, bool) or not 0 <= i < len(states):
+                raise ValueError(f"init_state must be an int in 0..{len(states) - 1}, got {i!r}")
+            self._env.reset()
+            self._env.set_init_state(states[i].numpy())
+        else:
+            if seed is not None:    # per task, so the same seed gives a different placement in every task
+                self._rng = random.Random(f"{self.suite}/{self.task.name}/{seed}")
+            # LIBERO's placement samplers draw from numpy's global generator, which env.seed seeds
+            self._env.seed(self.cfg.fresh_seed_base + self._rng.randrange(2 ** 30))
+            self._env.reset()
+        hold = torch.zeros(7, dtype=torch.float64)
+        hold[6] = -1.0
+        for _ in range(self.cfg.settle_steps):
+            self._env.step(hold.numpy())
+        self._t = 0
+        self._ops = self._plan()
+        info = {"success": False, "is_success": False, "task": self.task.name, "instruction": self.task.instruction}
+        return self._obs(), info
+
+    def step(self, action) -> tuple:
+        """action (7,) in [-1, 1] (clipped; NaN refused) -> (obs, reward 1/0, terminated on success or a NaN state,
+        truncated at max_steps, info with "success" and "is_success")."""
+        a = torch.as_tensor(action, dtype=torch.float64).flatten()
+        if a.numel() != 7:
+            raise ValueError(f"action must have 7 entries (dx, dy, dz, droll, dpitch, dyaw, gripper), "
+                             f"got shape {tuple(torch.as_tensor(action).shape)}")
+        if not bool(torch.isfinite(a).all()):
+            raise ValueError(f"action has non-finite entries: {a.tolist()}")
+        if self._ops is None:
+            raise ValueError("step() needs reset() first")
+        self._env.step(a.clamp(-1.0, 1.0).numpy())
+        self._t += 1
+        info = {"task": self.task.name}
+        if not bool(torch.isfinite(torch.from_numpy(self.data.qpos)).all()):
+            info["unstable"], success, terminated = True, False, True
+        else:
+            success = terminated = self.success()
+        info["success"] = info["is_success"] = success
+        truncated = not terminated and self._t >= self.max_steps
+        return self._obs(), float(success), terminated, truncated, info
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+        if getattr(self, "_env", None) is not None:
+            self._env.close()
+            self._env = None
+
+    # ---------------------------------------------------------------- observations
+    def _obs(self) -> Observation:
+        obs = Observation(self, torch.from_numpy(self.data.qpos).clone() if self.cameras else None)
+        obs.update(proprio=self.proprio(), instruction=self.task.instruction)
+        if not self.cameras:
+            obs["rgb"] = torch.empty((0, self.image_size, self.image_size, 3), dtype=torch.uint8)
+        return obs
+
+    def _render(self, qpos: torch.Tensor) -> torch.Tensor:
+        """(V, H, W, 3) uint8 upright frames of the state with joint positions qpos (rendering needs positions)."""
+        if self.renderer is None:
+            raise ValueError("the frames of an observation cannot be rendered after its env was closed")
+        m, v = self.model, self._view
+        v.qpos[:] = qpos.numpy()
+        mujoco.mj_kinematics(m, v)
+        mujoco.mj_comPos(m, v)
+        mujoco.mj_camlight(m, v)
+        rgb = torch.empty((len(self.cameras), self.image_size, self.image_size, 3), dtype=torch.uint8)
+        for i, cam in enumerate(self.cameras):
+            self.renderer.update_scene(v, camera=CAMERAS[cam])
+            self.renderer.render(out=rgb[i].numpy())
+        return rgb
+
+    def _tool(self) -> tuple:
+        d = self.data
+        return (torch.from_numpy(d.site_xpos[self._site]).clone(),
+                torch.from_numpy(d.site_xmat[self._site]).clone().view(3, 3))
+
+    def proprio(self) -> torch.Tensor:
+        """(PROPRIO_DIM,) = tool xyz (3), rotation columns 0-1 (6), gripper opening m (1), 7 arm joints."""
+        p, R = self._tool()
+        q = torch.from_numpy(self.data.qpos)
+        grip = q[self._fingers[0]] - q[self._fingers[1]]      # the Panda's fingers move +/- from the centre
+        return torch.cat([p, R[:, 0], R[:, 1], grip.view(1), q[self._arm]]).float()
+
+    def state(self) -> torch.Tensor:
+        """(STATE_DIM,) privileged state: each movable object's body position and rotation columns 0-1 in LIBERO's
+        object order, zero-padded to STATE_OBJECTS objects."""
+        out = torch.zeros(STATE_DIM, dtype=torch.float64)
+        for i, name in enumerate(self.movable):
+            p, R = self._pose(name)
+            out[9 * i:9 * i + 9] = torch.cat([p, R[:, 0], R[:, 1]])
+        return out.float()
+
+    def object_positions(self) -> dict:
+        """LIBERO object and fixture name (as its goal predicates name them) -> body position (3,) float64."""
+        return {n: self._pose(n)[0] for n in self._raw.obj_body_id}
+
+    def success(self) -> bool:
+        """LIBERO's goal check: every goal predicate of the task's BDDL file holds."""
+        return bool(self._env.check_success())
+
+    # ---------------------------------------------------------------- geometry (privileged)
+    def _pose(self, name: str) -> tuple:
+        b = self._raw.obj_body_id[name]
+        return (torch.from_numpy(self.data.xpos[b]).clone(), torch.from_numpy(self.data.xmat[b]).clone().view(3, 3))
+
+    def _box(self, name: str) -> tuple:
+        """The object's collision geoms' bounding box in its body frame: (lo (3,), hi (3,)), measured once."""
+        if name not in self._boxes:
+            m, d = self.model, self.data
+            root = self._raw.obj_body_id[name]
+
+            def under(b):
+                while b not in (0, root):
+                    b = self._parent[b]
+                return b == root
+            p, R = self._pose(name)
+            signs = torch.tensor([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=torch.float64)
+            pts = []
+            for g in range(m.ngeom):
+                if (m.geom_contype[g] or m.geom_conaffinity[g]) and under(self._geom_body[g]):
+                    aabb = torch.from_numpy(m.geom_aabb[g]).double()
+                    corners = aabb[:3] + signs * aabb[3:]
+                    gp = torch.from_numpy(d.geom_xpos[g]).double()
+                    gR = torch.from_numpy(d.geom_xmat[g]).double().view(3, 3)
+                    pts.append((gp + corners @ gR.T - p) @ R)
+            pts = torch.cat(pts)
+            self._boxes[name] = (pts.min(0).values, pts.max(0).values)
+        return self._boxes[name]
+
+    def _extent(self, name: str) -> tuple:
+        """World axis-aligned bounds of the object's box now: (lo (3,), hi (3,))."""
+        lo, hi = self._box(name)
+        p, R = self._pose(name)
+        signs = torch.tensor([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=torch.float64)
+        pts = p + (lo + signs * (hi - lo)) @ R.T
+        return pts.min(0).values, pts.max(0).values
+
+    def _floor_below(self, x: float, y: float, z: float, skip: int) -> float:
+        """Height of the highest surface under (x, y) below z, ignoring the robot and the bodies of object root
+        `skip` (a MuJoCo ray cast down; the table's height when nothing else is there)."""
+        m, d = self.model, self.data
+        start = torch.tensor([x, y, z], dtype=torch.float64)
+        down, gid = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64), torch.zeros(1, dtype=torch.int32)
+        for _ in range(8):
+            dist = mujoco.mj_ray(m, d, start.numpy(), down.numpy(), None, 1, -1, gid.numpy())
+            if dist < 0:
+                return -math.inf
+            hit = float(start[2]) - dist
+            body = self._geom_body[int(gid[0])]
+            if body not in self._robot_bodies and int(m.body_rootid[body]) != skip:
+                return hit
+            start[2] = hit - 1e-3
+        return -math.inf
+
+    # ---------------------------------------------------------------- scripted expert
+    def _plan(self) -> list:
+        """The expert's ops: one pick-and-place per "on"/"in" goal predicate; the others (open, close, turnon)
+        have no script yet, so a task with them gets none and the expert holds still. Measured on libero_spatial
+        and libero_object; libero_goal's and libero_10's pick-and-place tasks are untested."""
+        if any(g[0] not in ("on", "in") or len(g) != 3 for g in self.task.goal):
+            return []
+        return [_Op(g[0], g[1], g[2]) for g in self.task.goal]
+
+    def expert_action(self) -> torch.Tensor:
+        """The scripted expert's next action (7,) float32 in the current state (call after reset)."""
+        if self._ops is None:
+            raise ValueError("expert_action() needs reset() first")
+        while self._ops and self._ops[0].phase == len(self.PHASES) - 1:
+            self._ops.pop(0)
+        if not self._ops:
+            return self._act(None, None, -1.0)
+        return self._op_action(self._ops[0]).float()
+
+    def replan_expert(self) -> None:
+        """Restart the expert from the current state: an op whose goal predicate holds is dropped; a held object
+        goes on from the lift, anything else from the approach."""
+        if self._ops is None:
+            raise ValueError("replan_expert() needs reset() first")
+        ops = []
+        for op in self._plan():
+            if self._raw._eval_predicate([op.kind, op.obj, op.target]):
+                continue
+            if not ops and self._held(op.obj):
+                op.phase = self.PHASES.index("lift")
+                op.grasp = (None, self._yaw_now())
+            ops.append(op)
+        self._ops = ops
+
+    def _held(self, name: str) -> bool:
+        """The gripper touches the object."""
+        m, d = self.model, self.data
+        root, rootid, n = self._raw.obj_body_id[name], m.body_rootid.tolist(), d.ncon
+        for g1, g2 in zip(d.contact.geom1[:n].tolist(), d.contact.geom2[:n].tolist()):
+            a, b = self._geom_body[g1], self._geom_body[g2]
+            if (a in self._gripper_bodies and rootid[b] == root) or (b in self._gripper_bodies and rootid[a] == root):
+                return True
+        return False
+
+    def _yaw_now(self) -> float:
+        _, R = self._tool()
+        Rz = R @ _DOWN.T
+        return _wrap_half(math.atan2(float(Rz[1, 0]), float(Rz[0, 0])))
+
+    def _act(self, target: torch.Tensor | None, yaw: float | None, grip: float, speed: float = 1.0) -> torch.Tensor:
+        """Proportional action toward a tool position (and the down orientation turned by yaw)."""
+        a = torch.zeros(7, dtype=torch.float64)
+        a[6] = grip
+        if target is not None:
+            p, R = self._tool()
+            a[:3] = (self.cfg.gain * (target - p)).clamp(-speed, speed)
+            if yaw is not None:   # the goal orientation is reached in one step (OSC sets goal = now + delta)
+                a[3:6] = (_rot_vec(_rot_z(yaw) @ _DOWN @ R.T) / 0.5).clamp(-1.0, 1.0)
+        return a
+
+    def _choose_grasp(self, op: _Op) -> tuple:
+        """(grasp point offset from the body origin in the object's frame, yaw) for op.obj: across its narrow side
+        when it fits the fingers; else on its rim (a bowl), on the side with the most free space above."""
+        cfg = self.cfg
+        lo, hi = self._box(op.obj)
+        p, R = self._pose(op.obj)
+        up = int(R[2].abs().argmax())                    # the object axis closest to world z
+        side = [k for k in range(3) if k != up]
+        size = hi - lo
+        narrow = min(side, key=lambda k: float(size[k]))
+        centre = (lo + hi) / 2
+        top = float(self._extent(op.obj)[1][2])
+        height = float(size[up])
+        if float(size[narrow]) <= cfg.max_grip:
+            axis = R[:, narrow]
+            yaw = _wrap_half(math.atan2(float(axis[1]), float(axis[0])) - math.pi / 2)
+            world = p + R @ centre
+            world[2] = top - min(cfg.grasp_depth, height / 2)
+            return (world - p) @ R, yaw
+        # rim grasp: candidate points around the rim (in the object's frame, so a tilted bowl works too), the
+        # first whose open fingers (4 cm either side of the rim) reach the grasp height past walls and neighbours
+        radius = min(float(size[k]) for k in side) / 2 - cfg.rim_inset
+        sign = 1.0 if float(R[2, up]) > 0 else -1.0
+        rim = (hi if sign > 0 else lo)[up] - sign * cfg.rim_depth
+        skip = self._raw.obj_body_id[op.obj]
+        best = None
+        for k in range(8):
+            th = k * math.pi / 4
+            local = centre.clone()
+            local[side[0]] += radius * math.cos(th)
+            local[side[1]] += radius * math.sin(th)
+            local[up] = rim
+            point = p + R @ local
+            radial = R @ (local - centre)
+            radial[2] = 0.0
+            radial = radial / radial.norm().clamp_min(1e-9)
+            tangent = torch.stack([-radial[1], radial[0], radial[2]])
+            wall = max(self._floor_below(*(point + r * radial + t * tangent)[:2].tolist(), top + cfg.approach, skip)
+                       for r in (-0.045, -0.035, 0.035, 0.045) for t in (-0.01, 0.01))
+            heading = math.atan2(float(radial[1]), float(radial[0]))
+            # free fingers first, then the side nearest +y: the arm reaches it without turning its wrist
+            score = (wall > float(point[2]) - 0.005, abs(math.remainder(heading - math.pi / 2, 2 * math.pi)), wall)
+            if best is None or score < best[0]:
+                best = (score, point, heading)
+        _, point, heading = best
+        return (point - p) @ R, _wrap_half(heading - math.pi / 2)
+
+    def _target(self, op: _Op) -> tuple:
+        """Where the object's body origin must end (x, y), the surface it is released over (z) and the height the
+        carried object must clear (the top of the target's object: a basket's rim)."""
+        raw = self._raw
+        if op.target in raw.object_sites_dict:          # a region: LIBERO tests the origin inside the site's box
+            d, m = self.data, self.model
+            sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, op.target)
+            pos = torch.from_numpy(d.site_xpos[sid]).clone()
+            size = torch.as_tensor(raw.object_sites_dict[op.target].size, dtype=torch.float64)
+            half = (torch.from_numpy(d.site_xmat[sid]).clone().view(3, 3) @ size).abs()
+            owner = max((n for n in raw.obj_body_id if op.target.startswith(n + "_")), key=len, default=None)
+            surface = float(pos[2] - half[2])
+            top = float(self._extent(owner)[1][2]) if owner is not None else surface
+            return pos[:2], surface, max(top, surface)
+        p, _ = self._pose(op.target)
+        top = float(self._extent(op.target)[1][2])
+        return p[:2], top, top
+
+    def _op_action(self, op: _Op) -> torch.Tensor:
+        cfg = self.cfg
+        name = self.PHASES[op.phase]
+        p, _ = self._tool()
+        o, R = self._pose(op.obj)
+        if name in ("above", "descend") and (op.grasp is None or float((o - op.memo["o"]).norm()) > 0.01):
+            # (re)choose while the object still moves: a bowl may slide off its ramekin during the settle steps
+            if op.grasp is not None:
+                op.phase, op.t, name = 0, 0, "above"
+            op.grasp, op.memo["o"] = self._choose_grasp(op), o
+        off, yaw = op.grasp
+        nxt = False
+        if name in ("above", "descend"):
+            g = o + R @ off
+            if name == "above":
+                g[2] += cfg.approach
+            a = self._act(g, yaw, -1.0, 1.0 if name == "above" else cfg.descend_speed)
+            nxt = float((g - p).norm()) < (0.01 if name == "above" else cfg.tol)
+        elif name in ("close", "open"):
+            a = self._act(None, None, 1.0 if name == "close" else -1.0)
+            nxt = op.t + 1 >= (cfg.close_steps if name == "close" else cfg.open_steps)
+        elif name in ("lift", "carry", "lower"):
+            xy, surface, top = self._target(op)
+            lo, _ = self._extent(op.obj)
+            bottom = float(lo[2])
+            carry = top + cfg.clearance
+            if name == "lift":
+                if "z" not in op.memo:   # clear the target and whatever the object starts in (drawer walls)
+                    op.memo["z"] = float(p[2]) + max(cfg.lift, carry - bottom + 0.02)
+                    op.memo["z0"] = float(o[2])
+                g = p.clone()
+                g[2] = op.memo["z"]
+                nxt = float(p[2]) > op.memo["z"] - 0.01
+                if (nxt or op.t + 1 >= cfg.phase_steps) and float(o[2]) - op.memo["z0"] < cfg.lift / 2:
+                    # the object stayed behind: open and grasp again from the (re)chosen rim point
+                    op.memo["tries"] = op.memo.get("tries", 0) + 1
+                    if op.memo["tries"] <= cfg.retries:
+                        op.phase, op.t, op.grasp = 0, 0, None
+                        for k in ("z", "z0"):
+                            op.memo.pop(k)
+                        return self._act(None, None, -1.0).float()
+            else:
+                g = torch.cat([xy + (p[:2] - o[:2]), p[2:]])
+                if name == "carry":
+                    g[2] = op.memo.get("z", float(p[2]))
+                    nxt = float((g[:2] - p[:2]).norm()) < 0.01
+                else:
+                    g[2] = float(p[2]) + (surface + cfg.place_gap - bottom)
+                    # released at the height, or once the object rests on something (3 steps without sinking)
+                    still = op.memo.get("still", 0) + 1 if abs(float(p[2]) - op.memo.get("pz", 0.0)) < 1e-3 else 0
+                    op.memo["still"], op.memo["pz"] = still, float(p[2])
+                    nxt = bottom < surface + cfg.place_gap + 0.005 or still >= 3
+            a = self._act(g, yaw, 1.0, 1.0 if name != "lower" else 0.5)
+        elif name == "retreat":
+            if "rz" not in op.memo:
+                op.memo["rz"] = float(p[2]) + 0.08
+            g = p.clone()
+            g[2] = op.memo["rz"]
+            a = self._act(g, None, -1.0)
+            nxt = float(p[2]) > op.memo["rz"] - 0.01
+        else:
+            a = self._act(None, None, -1.0)
+        op.t += 1
+        if nxt or op.t >= cfg.phase_steps:
+            op.phase, op.t = op.phase + 1, 0
+        return a
+
+
+def make_env(suite: str, task, robot: str = "panda", image_size: int = 128, seed: int = 0, render: bool = True,
+             cameras: list = None, max_steps: int = None, cfg: LiberoConfig = CFG) -> LiberoEnv:
+    """An environment for tasks(suite)[task] (index, slug or LIBERO's task name); render=False skips the cameras."""
+    suite = _suite_name(suite)
+    ts = tasks(suite)
+    names = [t.name for t in ts]
+    if isinstance(task, int) and not isinstance(task, bool) and 0 <= task < len(ts):
+        t = ts[task]
+    elif task in names:
+        t = ts[names.index(task)]
+    elif task in [t.libero_name for t in ts]:
+        t = ts[[t.libero_name for t in ts].index(task)]
+    else:
+        raise _bad(f"{suite} task", task, [f"0-{len(ts) - 1}"] + names)
+    if robot not in ROBOTS:
+        raise _bad("robot", robot, ROBOTS)
+    cameras = list(cfg.cameras if cameras is None else cameras)
+    for c in cameras:
+        if c not in CAMERAS:
+            raise _bad("camera", c, list(CAMERAS))
+    if not isinstance(image_size, int) or not 16 <= image_size <= 1024:
+        raise ValueError(f"image_size must be an int in 16..1024, got {image_size!r}")
+    return LiberoEnv(suite, t, robot, image_size, seed, render and bool(cameras), cameras,
+                     max_steps or cfg.max_steps, cfg)
+
+
+def expert_stats(suite: str, tasks=None, episodes: int = 5, init_states: bool = False, max_steps: int = None,
+                 verbose: bool = False) -> dict:
+    """task name -> {"success": rate, "mean_steps", "max_steps"} of the scripted expert, physics only. Episode k
+    starts from a fresh placement reset(seed=k) (as demonstrations are collected), or from LIBERO's init state k."""
+    out = {}
+    for i in (range(len(_suite_tasks(suite))) if tasks is None else tasks):
+        t0 = time.perf_counter()
+        env = make_env(suite, i, render=False, max_steps=max_steps)
+        wins, lens = 0, []
+        for k in range(episodes):
+            env.reset(options={"init_state": k}) if init_states else env.reset(seed=k)
+            while True:
+                _, _, terminated, truncated, info = env.step(env.expert_action())
+                if terminated or truncated:
+                    break
+            wins += bool(info["success"])
+            lens.append(env._t)
+        env.close()
+        out[env.task.name] = {"success": wins / episodes, "mean_steps": sum(lens) / episodes, "max_steps": max(lens)}
+        if verbose:
+            print(f"{suite} {i} {env.task.name}: {out[env.task.name]} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    return out
+
+
+if __name__ == "__main__":
+    import argparse
+    import json
+    ap = argparse.ArgumentParser(description="the scripted expert's success per task (physics only)")
+    ap.add_argument("suite")
+    ap.add_argument("--tasks", type=int, nargs="*")
+    ap.add_argument("--episodes", type=int, default=5)
+    ap.add_argument("--init-states", action="store_true", help="episode k from LIBERO's init state k")
+    args = ap.parse_args()
+    res = expert_stats(args.suite, args.tasks, args.episodes, args.init_states, verbose=True)
+    print(json.dumps({"suite": args.suite, "init_states": args.init_states, "episodes": args.episodes,
+                      "mean": sum(r["success"] for r in res.values()) / len(res), "tasks": res}))
