@@ -32,7 +32,7 @@ LIBERO's evaluation does, before step 0.
 
 Public API
     SUITES: the four LIBERO suites;  suites() -> every suite of the benchmark dict (LIBERO-PRO's included)
-    tasks(suite) -> list[LiberoTask] (.name short slug, .instruction, .objects phrases, .goal, .index)
+    tasks(suite) -> list[LiberoTask] (.name short slug, .instruction, .objects phrases, .goal, .plan, .index)
     ROBOTS = ("panda",);  CAMERAS;  PROPRIO_DIM = 17;  STATE_DIM = 108;  LiberoConfig
     env = make_env(suite, task, robot="panda", image_size=128, seed=0, render=True, cameras=None, max_steps=None)
     obs, info = env.reset(seed=None, options=None);  obs, reward, terminated, truncated, info = env.step(action)
@@ -76,6 +76,8 @@ STATE_DIM = 9 * STATE_OBJECTS
 class LiberoConfig:
     cameras: tuple = ("agentview", "eye_in_hand")
     max_steps: int = 600            # ATM's evaluation limit per episode
+    pos_scale: float = 0.05         # m per unit translation action: OSC_POSE's output_max in LIBERO's controller
+                                    # config, which this does not set (ssi.py reads it to turn deltas into targets)
     settle_steps: int = 5           # zero-action steps after a reset (LIBERO's evaluations wait 5-10 for objects to land)
     shadows: bool = False           # rendering: off for cost (the scenes are 726k vertices)
     reflections: bool = False
@@ -116,6 +118,12 @@ class LiberoTask:
     index: int             # position in the suite
     libero_name: str = ""  # LIBERO's own task name
     bddl: str = ""         # path of the task's BDDL file
+
+    @property
+    def plan(self) -> list:
+        """The pick-and-places of the goal, in sim.Task.plan's form: ("pick", object, target) per "on"/"in"
+        predicate (ssi.py's Outcome reads which object a rollout must lift)."""
+        return [("pick", g[1], g[2]) for g in self.goal if g[0] in ("on", "in") and len(g) == 3]
 
 
 _STOP = {"the", "a", "an", "pick", "up", "and", "place", "it", "put", "both", "of", "its"}
@@ -192,9 +200,9 @@ def tasks(suite: str) -> list:
     """The suite's tasks as LiberoTask records (parses the BDDL files; no simulation is built)."""
     suite = _suite_name(suite)
     if suite not in _TASKS:
+        s = _benchmark()[suite]()        # first: without LIBERO, its error says how to install it
         from libero.libero import get_libero_path
         from libero.libero.envs.bddl_utils import robosuite_parse_problem
-        s = _benchmark()[suite]()
         out, seen = [], set()
         for i in range(s.n_tasks):
             t = s.get_task(i)

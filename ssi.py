@@ -4,7 +4,8 @@ Implements the whole method of "Learning Structured Scene Interfaces for Vision-
 the Perception Composer turns RGB + language into the Structured Scene Interface (SSI) — depth features (MDE,
 depth.py), a layout map from language-grounded boxes (LGOL, layout.py) and predicted point tracks (ICMP,
 motion.py) — and the Diffusion Action Planner (planner.py) maps SSI + RGB + proprio to an action chunk, rolled out
-in the MuJoCo tabletop of sim.py. This is the only module that imports the others.
+in the MuJoCo tabletop of sim.py or on the real LIBERO benchmark (libero_env.py, optional; its suites run the
+variants that read no SSI: dp, state, replay). This is the only module that imports the others.
 
 Sub-commands (``python ssi.py <cmd> --help`` for every flag):
     collect   record scripted-expert demonstrations          python ssi.py collect --suite spatial --episodes 50
@@ -73,6 +74,38 @@ def demo_seed(task: int, i: int, seed: int = 0) -> int:
 
 def eval_seed(task: int, i: int, seed: int = 0) -> int:
     return EVAL_SEED_BASE + demo_seed(task, i, seed)
+
+
+# Suites: the home simulator's (sim.py) and the real LIBERO benchmark's (libero_env.py, sim.py's env interface).
+# libero_env is imported only where a LIBERO suite is used, and LIBERO only by libero_env, so the home suites need
+# neither. LIBERO's demonstrations start from seeded placements, its evaluations from its fixed initial states.
+
+def suite_names() -> list[str]:
+    """The suites collect, train and protocol take (LIBERO's names are libero_env constants: no LIBERO needed)."""
+    import libero_env
+    return list(sim.SUITES) + list(libero_env.SUITES)
+
+
+def on_libero(suite: str) -> bool:
+    return suite not in sim.SUITES
+
+
+def env_module(suite: str):
+    """The module whose make_env, CFG, STATE_DIM and tasks serve `suite`: sim, or libero_env."""
+    if not on_libero(suite):
+        return sim
+    import libero_env
+    return libero_env
+
+
+def suite_tasks(suite: str) -> list:
+    """The suite's tasks (.name, .instruction, .objects, .plan), in order."""
+    if not on_libero(suite):
+        return sim.SUITES[suite]
+    try:
+        return env_module(suite).tasks(suite)
+    except ImportError as e:   # running a LIBERO suite without LIBERO installed is bad input: one line
+        raise ValueError(str(e)) from None
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -193,10 +226,10 @@ class TrainConfig:
     text_backend: str = "hash"
 
     def __post_init__(self):
-        if self.layout_steps is None:
-            self.layout_steps = LAYOUT_STEPS[self.suite]
+        if self.layout_steps is None:   # None on LIBERO, whose suites train no perception yet
+            self.layout_steps = LAYOUT_STEPS.get(self.suite)
         if self.motion_steps is None:
-            self.motion_steps = MOTION_STEPS[self.suite]
+            self.motion_steps = MOTION_STEPS.get(self.suite)
 
 
 def preset_planner(preset: str, **overrides) -> planner.PlannerConfig:
@@ -208,8 +241,11 @@ def module_configs(tc: TrainConfig) -> dict:
     dcfg = depth.DepthConfig.paper() if paper else depth.DepthConfig.cpu()
     lcfg = layout.LayoutConfig.paper() if paper else layout.LayoutConfig.cpu()
     mcfg = motion.MotionConfig.paper() if paper else motion.MotionConfig.cpu()
+    inputs = VARIANT_INPUTS[tc.variant]
+    if inputs.get("state_dim"):   # the privileged state is its simulator's (sim.py 55 numbers, LIBERO 108)
+        inputs = {**inputs, "state_dim": env_module(tc.suite).STATE_DIM}
     pcfg = preset_planner(tc.preset, **{"proprio_dim": sim.PROPRIO_DIM, "depth_channels": dcfg.feat_dim,
-                                        "text_dim": TEXT_DIM, **VARIANT_INPUTS[tc.variant]})
+                                        "text_dim": TEXT_DIM, **inputs})
     return {"depth": dcfg, "layout": lcfg, "motion": mcfg, "planner": pcfg}
 
 
@@ -327,7 +363,7 @@ def delta_action(target: torch.Tensor, proprio: torch.Tensor, pos_scale: float =
 
 def task_phrases(suite: str, task: int) -> list[str]:
     """What LGOL is asked for: the task-relevant objects named in the instruction, and the manipulator."""
-    return list(dict.fromkeys(list(sim.SUITES[suite][task].objects) + ["gripper"]))
+    return list(dict.fromkeys(list(suite_tasks(suite)[task].objects) + ["gripper"]))
 
 
 class PerceptionComposer:
@@ -768,13 +804,15 @@ def translate_scene(proprio: torch.Tensor, state: torch.Tensor, actions: torch.T
     """The state variant's augmentation: one random xy offset per sample (±tc.state_shift metres) added to every
     present object's position, the tool position and, with position targets, the targets. A planner that imitates
     from 10 demonstrations per task could otherwise replay the nearest one; this asks it to move with the objects.
-    proprio (B, To, PROPRIO_DIM), state (B, To, STATE_DIM), actions (B, H, 7) → the same, translated."""
+    proprio (B, To, PROPRIO_DIM), state (B, To, STATE_DIM) of either simulator, actions (B, H, 7) → the same,
+    translated."""
     d = torch.zeros(len(state), 1, 3)
     d[..., :2] = (torch.rand(len(state), 1, 2, generator=g) * 2 - 1) * tc.state_shift
-    objs = state[..., :-1].reshape(*state.shape[:2], sim.STATE_OBJECTS, 9).clone()
+    n = state.shape[-1] // 9    # object slots of 9 numbers; what follows them (sim.py's drawer opening) stays
+    objs = state[..., :9 * n].reshape(*state.shape[:2], n, 9).clone()
     present = objs[..., 3:].abs().sum(-1, keepdim=True) > 0                    # a padded slot is all zeros
     objs[..., :3] += d[:, :, None] * present
-    state = torch.cat([objs.flatten(2), state[..., -1:]], -1)
+    state = torch.cat([objs.flatten(2), state[..., 9 * n:]], -1)
     proprio = proprio.clone()
     proprio[..., :3] += d
     if tc.actions != "delta":   # position targets (relative ones are taken after the translation)
@@ -1032,14 +1070,15 @@ class Outcome:
         return "lifted another object" if self.lifted else "lifted nothing"
 
 
-def run_episodes(envs: list, seeds: list[int], act, videos: list | None = None, keep=None
-                 ) -> list[tuple[bool, int, Outcome]]:
+def run_episodes(envs: list, seeds: list[int], act, videos: list | None = None, keep=None,
+                 init_states: list[int] | None = None) -> list[tuple[bool, int, Outcome]]:
     """reset(seeds[i]) each env, then step them in lockstep: act(live, obs) -> (actions (len(live), 7), frames to
     film or None) for the envs still running (`live`: their indices, obs: their observations) until every episode
     has ended, each action watched by an Outcome; env i's frames go to the MP4 videos[i] (None: none). keep(rows),
     if given, hears after a step which of the live envs still run. Returns per env (success, control steps, what it
-    did)."""
-    obs = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
+    did). With init_states, env i starts from LIBERO's fixed initial state init_states[i] instead."""
+    obs = [(env.reset(options={"init_state": init_states[i]}) if init_states else env.reset(seed=s))[0]
+           for i, (env, s) in enumerate(zip(envs, seeds))]
     outcomes = [Outcome(env) for env in envs]
     frames, steps, done = [[] for _ in envs], [0] * len(envs), [None] * len(envs)
     live = list(range(len(envs)))
@@ -1065,13 +1104,14 @@ def run_episodes(envs: list, seeds: list[int], act, videos: list | None = None, 
 
 
 def rollouts(envs: list, task: int, composer: PerceptionComposer | None, model, tc: TrainConfig, seeds: list[int],
-             device, videos: list | None = None, sampler: str | None = None, action_steps: int | None = None
-             ) -> list[tuple[bool, int, Outcome]]:
+             device, videos: list | None = None, sampler: str | None = None, action_steps: int | None = None,
+             init_states: list[int] | None = None) -> list[tuple[bool, int, Outcome]]:
     """The planner on one task's envs stepped in lockstep, one plan call for all of them: env i starts from
     reset(seeds[i]) and draws its diffusion noise and ICMP query points from generators seeded by seeds[i], so an
     episode's outcome does not depend on which others share its batch. sampler: e.g. "ddim16" (default the run's);
     action_steps: actions executed per predicted chunk (default the planner config's). Returns per env (success,
-    control steps, what it did)."""
+    control steps, what it did). With init_states, env i starts from LIBERO's fixed initial state init_states[i]
+    (seeds[i] still seeds its noise)."""
     method, n_steps = parse_sampler(sampler or tc.sampler)
     policy = planner.Policy(model, num_steps=n_steps, method=method, n_action_steps=action_steps,
                             generator=[torch.Generator(device=device).manual_seed(s) for s in seeds])
@@ -1108,7 +1148,7 @@ def rollouts(envs: list, task: int, composer: PerceptionComposer | None, model, 
         nonlocal anchor
         policy.keep(rows)
         anchor = anchor[rows] if anchor is not None else None
-    return run_episodes(envs, seeds, act, videos, keep)
+    return run_episodes(envs, seeds, act, videos, keep, init_states)
 
 
 def replays(envs: list, seeds: list[int], actions: list[torch.Tensor], videos: list | None = None
@@ -1131,7 +1171,7 @@ def curve_success(model, tc: TrainConfig, composer: PerceptionComposer | None, d
     """Success of the planner on tc.curve_episodes fixed held-out initial states per task: one learning-curve point."""
     wins = n = 0
     for k in task_indices(tc.suite, tc.tasks):
-        envs = [sim.make_env(tc.suite, k, robot=tc.robot, render=reads_images(model.cfg))
+        envs = [env_module(tc.suite).make_env(tc.suite, k, robot=tc.robot, render=reads_images(model.cfg))
                 for _ in range(tc.curve_episodes)]
         seeds = [eval_seed(k, i, CURVE_SEED) for i in range(tc.curve_episodes)]
         wins += sum(ok for ok, _, _ in rollouts(envs, k, composer, model, tc, seeds, device))
@@ -1142,15 +1182,49 @@ def curve_success(model, tc: TrainConfig, composer: PerceptionComposer | None, d
 
 
 EVAL_BATCH = 20   # rollouts of a task stepped in lockstep by default: a whole default evaluation of a task
+LIBERO_EVAL_BATCH = 5   # a LIBERO env with its renderer holds ~1 GB (726k-vertex scenes): 20 would need 20 GB
+
+
+def perturbations(suite: str) -> list[str]:
+    """The LIBERO-PRO suites a run of LIBERO suite `suite` may be evaluated on: named after it (libero_spatial_lan,
+    ..._swap, ...), with as many tasks, task i for task i, and installed (LIBERO-PRO ships the files of only some)."""
+    n, out = len(suite_tasks(suite)), []
+    for s in env_module(suite).suites():
+        if s.startswith(suite + "_"):
+            try:
+                if len(suite_tasks(s)) == n:
+                    out.append(s)
+            except OSError:    # its BDDL files are not installed
+                continue
+    return out
+
+
+def check_eval_suite(tc: TrainConfig, suite: str) -> None:
+    """A run is evaluated on its own suite or, from a LIBERO suite, on one of its perturbations; else ValueError."""
+    if suite == tc.suite:
+        return
+    if tc.variant == "replay":
+        raise ValueError(f"--suite {suite}: the replay rung replays its demonstrations on their own initial states, "
+                         f"so only on its own suite; valid: {tc.suite}")
+    valid = [tc.suite] + (perturbations(tc.suite) if on_libero(tc.suite) else [])
+    if suite not in valid:
+        raise ValueError(f"--suite {suite}: a run of {tc.suite} is evaluated on its own suite or on a LIBERO-PRO "
+                         f"perturbation of it with as many tasks; valid: {', '.join(valid)}")
 
 
 def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sampler: str | None = None,
-             action_steps: int | None = None, batch: int = EVAL_BATCH) -> dict:
-    """Rollouts of a trained run on `episodes` initial states per task no demonstration started from (for the
-    replay rung: its first `episodes` demonstrations per task, each from its own initial state), `batch` of a task
-    at a time in lockstep (the outcomes do not depend on it)."""
+             action_steps: int | None = None, batch: int | None = None, suite: str | None = None) -> dict:
+    """Rollouts of a trained run on `episodes` initial states per task no demonstration started from — on LIBERO its
+    fixed initial states 0 … episodes−1 (ATM's protocol) — (for the replay rung: its first `episodes`
+    demonstrations per task, each from its own initial state), `batch` of a task at a time in lockstep (the outcomes
+    do not depend on it; default EVAL_BATCH, LIBERO_EVAL_BATCH on LIBERO). suite: a LIBERO-PRO perturbation of the
+    run's suite to evaluate on (check_eval_suite)."""
     from tqdm import tqdm
     tc, cfgs = load_config(run)
+    if suite is not None:
+        check_eval_suite(tc, suite)
+        tc.suite = suite
+    batch = batch or (LIBERO_EVAL_BATCH if on_libero(tc.suite) else EVAL_BATCH)
     sampler = sampler or tc.sampler
     parse_sampler(sampler)
     pcfg = cfgs["planner"]
@@ -1173,9 +1247,12 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     per_task, outcomes, grasp_cm, wins_by_rollout, t0, total_steps = {}, {}, {}, {}, time.time(), 0
     bar = tqdm(total=len(tasks) * episodes, desc=f"eval {tc.suite}", unit="ep")
     for k in tasks:
-        name = sim.SUITES[tc.suite][k].name
-        envs = [sim.make_env(tc.suite, k, robot=tc.robot, image_size=128, render=render)
+        name = suite_tasks(tc.suite)[k].name
+        envs = [env_module(tc.suite).make_env(tc.suite, k, robot=tc.robot, image_size=128, render=render)
                 for _ in range(min(batch, episodes))]
+        fixed = on_libero(tc.suite) and replays_of is None
+        if fixed and episodes > envs[0].n_init_states:
+            raise ValueError(f"--episodes {episodes}: {tc.suite} has {envs[0].n_init_states} initial states per task")
         results = []
         for first in range(0, episodes, len(envs)):
             ids = list(range(first, min(first + len(envs), episodes)))
@@ -1186,7 +1263,7 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
                 results += replays(envs[:len(ids)], *zip(*(replays_of[name][i] for i in ids)), vids)
             else:
                 results += rollouts(envs[:len(ids)], k, composer, model, tc, [eval_seed(k, i, seed) for i in ids],
-                                    device, vids, sampler, action_steps)
+                                    device, vids, sampler, action_steps, ids if fixed else None)
             bar.update(len(ids))
             bar.set_postfix(task=name[:20], success=f"{sum(ok for ok, _, _ in results)}/{len(results)}")
         for env in envs:
@@ -1349,7 +1426,7 @@ def plot_success(log: RunLog, path: str) -> None:
 # Demonstrations.
 
 def task_indices(suite: str, tasks: int | None) -> list[int]:
-    n = len(sim.SUITES[suite])
+    n = len(suite_tasks(suite))
     if tasks is not None and tasks > n:
         raise ValueError(f"--tasks {tasks} is more than the {n} tasks of suite {suite!r}")
     return list(range(tasks or n))
@@ -1358,15 +1435,19 @@ def task_indices(suite: str, tasks: int | None) -> list[int]:
 def collect(suite: str, robot: str, tasks: list[int], episodes: int, out: str, labels: bool = False,
             seed: int = 0, image_size: int = 128) -> tuple[int, int]:
     """Records `episodes` expert rollouts per task into `out`, one file per successful one; returns (kept, tried).
+    On a LIBERO suite they start from fresh seeded placements (its evaluations from LIBERO's fixed initial states).
 
     Files already there are kept (an interrupted collection resumes), and count as kept.
     """
     from tqdm import tqdm
+    if labels and on_libero(suite):
+        raise ValueError(f"--labels: {suite} records no privileged labels yet (depth, boxes and tracks would come "
+                         f"from LIBERO's renderer); collect without --labels")
     os.makedirs(out, exist_ok=True)
     kept = tried = 0
     bar = tqdm(total=len(tasks) * episodes, desc=f"collect {suite}/{robot}", unit="ep")
     for k in tasks:
-        name = sim.SUITES[suite][k].name
+        name = suite_tasks(suite)[k].name
         env = None
         for i in range(episodes):
             s = demo_seed(k, i, seed)
@@ -1375,7 +1456,7 @@ def collect(suite: str, robot: str, tasks: list[int], episodes: int, out: str, l
             if os.path.exists(path):
                 kept += 1
             else:
-                env = env or sim.make_env(suite, k, robot=robot, image_size=image_size, seed=s)
+                env = env or env_module(suite).make_env(suite, k, robot=robot, image_size=image_size, seed=s)
                 ep = sim.record_episode(env, s, labels=labels)
                 if ep["success"]:
                     atomic_save(ep, path)
@@ -1392,12 +1473,13 @@ def demo_files(folder: str, suite: str, tasks: list[int], per_task: int, skip: i
     """(path, task) of kept demonstrations skip … skip+per_task−1 of each task, in seed order."""
     out = []
     for k in tasks:
-        name = sim.SUITES[suite][k].name
+        name = suite_tasks(suite)[k].name
         files = sorted((f for f in os.listdir(folder) if f.startswith(name + "-") and f.endswith(".pt")),
                        key=lambda f: int(f[len(name) + 1:-3])) if os.path.isdir(folder) else []
         if len(files) < skip + per_task:
             raise ValueError(f"{folder} holds {len(files)} demonstrations of task {name!r}, {skip + per_task} "
-                             f"needed; run: python ssi.py collect --suite {suite} --labels --episodes {skip + per_task}")
+                             f"needed; run: python ssi.py collect --suite {suite}"
+                             f"{'' if on_libero(suite) else ' --labels'} --episodes {skip + per_task}")
         out += [(os.path.join(folder, f), k) for f in files[skip:skip + per_task]]
     return out
 
@@ -1509,6 +1591,10 @@ def train_config(a) -> tuple[TrainConfig, dict]:
     if a.state_shift is not None:
         tc.state_shift = a.state_shift
     cfgs = module_configs(tc)
+    if on_libero(tc.suite) and reads_ssi(cfgs["planner"]):
+        works = [v for v in VARIANTS if not reads_ssi(module_configs(TrainConfig(variant=v))["planner"])]
+        raise ValueError(f"--variant {tc.variant} reads the SSI, whose labels on {tc.suite} (depth, boxes, tracks "
+                         f"from LIBERO's renderer) are not recorded yet; valid on LIBERO suites: {', '.join(works)}")
     chosen = {k: v for k, v in (("down_dims", a.unet), ("grid", a.grid), ("keypoints", a.keypoints), ("lr", a.lr))
               if v}
     if chosen:
@@ -1546,14 +1632,14 @@ def cmd_train(a) -> int:
         for stage in stages:
             if stage == "collect":
                 kept, tried = collect(tc.suite, tc.robot, tasks, max(tc.perception_demos, tc.demos), data,
-                                      labels=True)
+                                      labels=not on_libero(tc.suite))
                 print(f"expert success: {kept}/{tried}")
             elif stage in ("depth", "layout", "motion"):
                 run_perception_stage(stage, tc, cfgs, data, tasks, device)
             elif stage == "replay":   # the run keeps what it replays: each demonstration's seed and actions
                 eps = [load_file(path, "episode") for path, _ in demo_files(data, tc.suite, tasks, tc.demos)]
                 atomic_save({t.name: [(e["seed"], e["actions"]) for e in eps if e["task"] == t.name]
-                             for t in (sim.SUITES[tc.suite][k] for k in tasks)}, os.path.join(run, "replay.pt"))
+                             for t in (suite_tasks(tc.suite)[k] for k in tasks)}, os.path.join(run, "replay.pt"))
         if "planner" in stages and learns_perception(tc):
             pdir = perception_dir(tc, tasks, data)
             for name in ("depth", "layout", "motion"):
@@ -1581,7 +1667,8 @@ def cmd_train(a) -> int:
         barrier()
         cache = load_file(cache_path, "SSI cache")
         if tc.actions != "delta":   # the cache keeps the recorded deltas: every variant and seed shares it
-            cache["actions"] = target_actions(cache["actions"], cache["proprio"])
+            cache["actions"] = target_actions(cache["actions"], cache["proprio"],
+                                              env_module(tc.suite).CFG.pos_scale)
         log = RunLog(os.path.join(run, "log.jsonl"))
         curve = tc.curve_every and rank == 0
         composer = composer_of(run, cfgs, tc, device) if curve else None
@@ -1634,13 +1721,13 @@ def cmd_eval(a) -> int:
     if not os.path.isdir(a.run):
         raise ValueError(f"--run {a.run}: no such run folder (runs are made by python ssi.py train)")
     result = evaluate(a.run, a.episodes, a.seed, torch.device(a.device), a.video, a.sampler, a.action_steps,
-                      a.batch)
+                      a.batch, a.suite)
     print(success_table(result))
     tc, cfgs = load_config(a.run)
     st, own = result["setting"], result_setting(tc, cfgs["planner"])
-    # another sampler's or action steps' than the run's own: its own file (compare reads eval-<seed>.json)
-    tags = "".join(f"-{v}" if k == "sampler" else f"-a{v}" for k, v in st.items()
-                   if k in ("sampler", "action_steps") and v != own[k])
+    # another suite's, sampler's or action steps' than the run's own: its own file (compare reads eval-<seed>.json)
+    tags = "".join(f"-a{v}" if k == "action_steps" else f"-{v}" for k, v in st.items()
+                   if k in ("suite", "sampler", "action_steps") and v != own[k])
     base = os.path.join(a.run, f"eval-{a.seed}{tags}")
     atomic_write_text(json.dumps(result, indent=1) + "\n", base + ".json")
     atomic_write_text("task,success\n" + "".join(f"{k},{v}\n" for k, v in result["tasks"].items()), base + ".csv")
@@ -1653,7 +1740,7 @@ def cmd_eval(a) -> int:
 def eval_info(result: dict) -> dict:
     """The evaluation in LeRobot's eval_info.json schema (per_task, per_group, overall), so tools that read
     LeRobot evaluations read this one."""
-    suite, names = result["setting"]["suite"], [t.name for t in sim.SUITES[result["setting"]["suite"]]]
+    suite, names = result["setting"]["suite"], [t.name for t in suite_tasks(result["setting"]["suite"])]
     per_task = [{"task_group": suite, "task_id": names.index(name),
                  "metrics": {"successes": [c == "1" for c in won]}} for name, won in result["rollouts"].items()]
     n = sum(len(t["metrics"]["successes"]) for t in per_task)
@@ -1785,6 +1872,8 @@ def result_cells(results: list[dict]) -> dict[tuple[str, str, str], dict[int, di
     cells: dict = {}
     for r in results:
         st = r["setting"]
+        if on_libero(st["suite"]):   # the tables' columns are the home suites: LIBERO's would need LIBERO to read
+            continue
         tags = setting_tags(st)
         perception = tags.pop("perception", None)
         variant = st["variant"] + (f" ({perception})" if perception else "")
@@ -2271,7 +2360,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
 
     def common(q, suite="spatial"):
-        q.add_argument("--suite", default=suite, choices=list(sim.SUITES))
+        q.add_argument("--suite", default=suite, choices=suite_names())
         q.add_argument("--robot", default="panda", choices=list(sim.ROBOTS))
         q.add_argument("--seed", type=_nonneg, default=0)
 
@@ -2334,14 +2423,16 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--action-steps", type=_positive, default=None,
                    help="actions executed per predicted chunk before the next plan (default the run's: 12 in "
                         "the cpu preset, 8 in the paper's)")
-    q.add_argument("--batch", type=_positive, default=EVAL_BATCH,
-                   help=f"rollouts of a task stepped in lockstep, one planner call for all (default {EVAL_BATCH}); "
-                        f"the outcomes do not depend on it")
+    q.add_argument("--batch", type=_positive, default=None,
+                   help=f"rollouts of a task stepped in lockstep, one planner call for all (default {EVAL_BATCH}, "
+                        f"on LIBERO {LIBERO_EVAL_BATCH}); the outcomes do not depend on it")
     q.add_argument("--device", default="cpu")
     q.add_argument("--results", default="results", help="where the result JSON goes")
+    q.add_argument("--suite", default=None, help="a LIBERO-PRO perturbation of a LIBERO run's suite, e.g. "
+                                                 "libero_spatial_lan (default: the run's own suite)")
 
     q = sub.add_parser("protocol", help="the paper's protocol: variants × seeds, train + eval, results/*.json")
-    q.add_argument("--suite", default="spatial", choices=list(sim.SUITES))
+    q.add_argument("--suite", default="spatial", choices=suite_names())
     q.add_argument("--robot", default="panda", choices=list(sim.ROBOTS))
     q.add_argument("--variants", nargs="+", default=["ssi", "dp"], choices=VARIANTS)
     q.add_argument("--seeds", nargs="+", type=_nonneg, default=[0, 1, 2])

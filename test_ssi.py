@@ -5,6 +5,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported anywhere
 import dataclasses
 import fcntl
+import functools
 import hashlib
 import io
 import json
@@ -1716,8 +1717,8 @@ ROOT = os.path.dirname(os.path.abspath(__file__))
 TINY = ["--suite", "goal", "--tasks", "2", "--demos", "2", "--perception-demos", "3", "--perception-steps", "20"]
 
 
-def _cli(args, cwd, timeout=600, module=("ssi.py",)):
-    env = {**os.environ, "OMP_NUM_THREADS": "2", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+def _cli(args, cwd, timeout=600, module=("ssi.py",), threads=2):
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     return subprocess.run([sys.executable, *[os.path.join(ROOT, m) if m.endswith(".py") else m for m in module],
                            *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
 
@@ -1822,6 +1823,34 @@ def test_ssi_train_into_a_file_is_one_line_exit_2_and_keeps_the_file(tmp_path):
 def test_ssi_bad_choice_names_valid_choices(tmp_path):
     r = _cli(["collect", "--suite", "nope"], tmp_path, timeout=120)
     assert all(s in r.stderr for s in sim.SUITES)
+
+
+def _one_line_error(r, *needles):
+    """Exit code 2 and one line of stderr naming the needles (robosuite's import warnings aside, under LIBERO)."""
+    lines = [line for line in r.stderr.strip().splitlines() if not line.startswith("[robosuite WARNING]")]
+    return r.returncode == 2 and len(lines) == 1 and all(n in lines[0] for n in needles) and "Traceback" not in r.stderr
+
+
+def test_ssi_libero_suites_are_choices_and_the_ssi_variants_are_refused_there(tmp_path):
+    # the choices come from libero_env's constants: no LIBERO needed to list them
+    for cmd in ("collect", "train", "protocol"):
+        for suite in libero_env.SUITES:
+            assert ssi.build_parser().parse_args([cmd, "--suite", suite]).suite == suite
+    assert ssi.TrainConfig(suite="libero_spatial").layout_steps is None            # trains no perception
+    state = ssi.module_configs(ssi.TrainConfig(suite="libero_10", variant="state"))["planner"]
+    assert state.state_dim == libero_env.STATE_DIM != sim.STATE_DIM
+    r = _cli(["train", "--suite", "libero_spatial", "--variant", "ssi"], tmp_path, timeout=120)
+    assert _one_line_error(r, "--variant ssi", "valid on LIBERO suites: dp, state, replay"), r.stderr
+    r = _cli(["collect", "--suite", "libero_object", "--labels"], tmp_path, timeout=120)
+    assert _one_line_error(r, "LIBERO"), r.stderr      # no labels there, or (without it) no LIBERO
+
+
+def test_ssi_eval_on_another_suite_than_a_perturbation_of_the_runs_is_refused(tmp_path):
+    for variant in ("dp", "replay"):
+        tc = ssi.TrainConfig(suite="spatial", variant=variant)
+        ssi.save_config(str(tmp_path / variant), tc, ssi.module_configs(tc))
+        r = _cli(["eval", "--run", variant, "--suite", "libero_spatial_lan"], tmp_path, timeout=120)
+        assert _one_line_error(r, "--suite libero_spatial_lan", "valid: spatial"), r.stderr
 
 
 def test_ssi_output_into_a_closed_pipe_stops_quietly():
@@ -2045,20 +2074,27 @@ def test_ssi_protocol_skips_a_cell_eval_has_measured(_ssi_tiny_run):
     assert "measured already" not in r.stdout and "| 2 tasks, 2 demos, 5 steps, lr 0.001 | dp |" in r.stdout
 
 
-def test_ssi_rollout_executes_position_targets_as_targets():
-    # a planner that always plans the same position: with target actions the tool goes there and stays; read as
-    # deltas, the same output keeps pushing the tool away
-    env = sim.make_env("spatial", 0, max_steps=30)
-    obs, _ = env.reset(seed=3)
-    goal = obs["proprio"][:3] + torch.tensor([0.08, -0.06, 0.05])
+def _constant_plan_misses(env, goal, suite="spatial", **rollout_kw) -> dict:
+    """How far the tool ends from `goal` (m) under a planner that always plans that one position, its chunks read
+    as position targets and as deltas, one rollout each."""
     model = planner.DAP(ssi.module_configs(ssi.TrainConfig(variant="dp"))["planner"])
     chunk = torch.zeros(1, model.cfg.horizon, 7)
     chunk[..., :3], chunk[..., 6] = goal, -1.0
     model.predict_action = lambda obs, *args, **kwargs: chunk.expand(len(obs["proprio"]), -1, -1)
     miss = {}
     for actions in ("target", "delta"):
-        ssi.rollouts([env], 0, None, model, ssi.TrainConfig(variant="dp", actions=actions), [3], "cpu")
+        tc = ssi.TrainConfig(suite=suite, variant="dp", actions=actions)
+        ssi.rollouts([env], 0, None, model, tc, [3], "cpu", **rollout_kw)
         miss[actions] = (env.proprio()[:3] - goal).norm().item()
+    return miss
+
+
+def test_ssi_rollout_executes_position_targets_as_targets():
+    # a planner that always plans the same position: with target actions the tool goes there and stays; read as
+    # deltas, the same output keeps pushing the tool away
+    env = sim.make_env("spatial", 0, max_steps=30)
+    obs, _ = env.reset(seed=3)
+    miss = _constant_plan_misses(env, obs["proprio"][:3] + torch.tensor([0.08, -0.06, 0.05]))
     assert miss["target"] < 0.005 < 0.05 < miss["delta"], miss
 
 
@@ -2459,3 +2495,42 @@ def test_libero_env_observation_step_and_expert_episode():
         assert info["success"] and terminated and reward == 1.0 and env._t < env.max_steps
     finally:
         env.close()
+
+
+def test_libero_env_through_ssi_collect_train_eval(tmp_path):
+    """The pipeline on LIBERO through the CLI: scripted demonstrations from seeded placements, a few dp steps, one
+    rollout from LIBERO's init state 0 under the 600-step limit, its result named by the LIBERO suite; another
+    suite than a LIBERO-PRO perturbation of the run's is refused."""
+    pytest.importorskip("libero")
+    # one thread: a rollout's small torch ops gain nothing from a second one, and lose several-fold on shared cores
+    cli = functools.partial(_cli, cwd=tmp_path, threads=1)
+    r = cli(["collect", "--suite", "libero_spatial", "--tasks", "1", "--episodes", "2"])
+    assert r.returncode == 0 and "expert success: 2/2" in r.stdout, r.stderr[-3000:]
+    name = libero_env.tasks("libero_spatial")[0].name
+    ep = torch.load(tmp_path / "data" / "libero_spatial_panda" / f"{name}-0.pt", weights_only=True)
+    assert ep["suite"] == "libero_spatial" and ep["state"].shape[1] == libero_env.STATE_DIM and ep["success"]
+    r = cli(["train", "--suite", "libero_spatial", "--tasks", "1", "--demos", "2", "--perception-demos", "2",
+             "--variant", "dp", "--steps", "3", "--out", "runs/dp"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    r = cli(["eval", "--run", "runs/dp", "--episodes", "1"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((tmp_path / "runs" / "dp" / "eval-0.json").read_text())
+    assert res["setting"]["suite"] == "libero_spatial" and list(res["rollouts"]) == [name]
+    assert 0 < res["control_steps"] <= 600 and os.path.exists(ssi.result_path(res, str(tmp_path / "results")))
+    r = cli(["eval", "--run", "runs/dp", "--suite", "libero_object"], timeout=120)
+    assert _one_line_error(r, "--suite libero_object", "libero_spatial_lan"), r.stderr[-3000:]
+
+
+def test_libero_env_rollout_executes_position_targets_as_targets():
+    """ssi.py's position targets on LIBERO's OSC_POSE (0.05 m per unit, from the measured grip site, as sim.py's):
+    a planner that always plans one position brings the tool there and holds it; read as deltas, it drifts off."""
+    pytest.importorskip("libero")
+    env = libero_env.make_env("libero_spatial", 0, image_size=32, max_steps=30)
+    try:
+        obs, _ = env.reset(options={"init_state": 0})
+        miss = _constant_plan_misses(env, obs["proprio"][:3] + torch.tensor([0.08, -0.06, 0.05]), "libero_spatial",
+                                     init_states=[0])
+        assert miss["target"] < 0.005 < 0.05 < miss["delta"], miss
+    finally:
+        env.close()
+
