@@ -32,7 +32,8 @@ LIBERO's evaluation does, before step 0.
 
 Public API
     SUITES: the four LIBERO suites;  suites() -> every suite of the benchmark dict (LIBERO-PRO's included)
-    tasks(suite) -> list[LiberoTask] (.name short slug, .instruction, .objects phrases, .goal, .plan, .index)
+    tasks(suite) -> list[LiberoTask] (.name short slug, .instruction, .objects phrases, .goal, .plan, .index);
+        base_suite(suite) -> the LIBERO suite a LIBERO-PRO suite perturbs
     ROBOTS = ("panda",);  CAMERAS;  PROPRIO_DIM = 17;  STATE_DIM = 108;  LiberoConfig
     env = make_env(suite, task, robot="panda", image_size=128, seed=0, render=True, cameras=None, max_steps=None)
     obs, info = env.reset(seed=None, options=None);  obs, reward, terminated, truncated, info = env.step(action)
@@ -112,12 +113,13 @@ def _bad(what: str, value, choices) -> ValueError:
 @dataclass
 class LiberoTask:
     name: str              # short slug of the instruction, unique in its suite
-    instruction: str       # LIBERO's language
+    instruction: str       # LIBERO's language; on a LIBERO-PRO suite that rewords it, the reworded one
     objects: list          # phrases of the task-relevant objects named in the instruction ("black bowl", "plate")
     goal: list             # LIBERO's goal predicates, e.g. [["on", "akita_black_bowl_1", "plate_1"]]
     index: int             # position in the suite
     libero_name: str = ""  # LIBERO's own task name
     bddl: str = ""         # path of the task's BDDL file
+    wording: str = ""      # the instruction as the BDDL file words it
 
     @property
     def plan(self) -> list:
@@ -196,11 +198,21 @@ def _phrase(name: str, instruction: str, instances: list) -> str:
     return phrase or category.replace("_", " ")
 
 
+def base_suite(suite: str) -> str | None:
+    """The LIBERO suite a LIBERO-PRO suite perturbs (libero_spatial_lan -> libero_spatial); None for the four."""
+    suite = _suite_name(suite)
+    return None if suite in SUITES else max((s for s in SUITES if suite.startswith(s + "_")), key=len, default=None)
+
+
 def tasks(suite: str) -> list:
-    """The suite's tasks as LiberoTask records (parses the BDDL files; no simulation is built)."""
+    """The suite's tasks as LiberoTask records (parses the BDDL files; no simulation is built). LIBERO's benchmark
+    names every suite's task i by the same file-derived language; a LIBERO-PRO suite's reworded instruction
+    (_lan, _task) is only in its BDDL file, which also words the base task differently from that language. So a
+    task takes its BDDL wording where it differs from its base task's, and the base task's language otherwise."""
     suite = _suite_name(suite)
     if suite not in _TASKS:
         s = _benchmark()[suite]()        # first: without LIBERO, its error says how to install it
+        base = tasks(base_suite(suite)) if base_suite(suite) else None
         from libero.libero import get_libero_path
         from libero.libero.envs.bddl_utils import robosuite_parse_problem
         out, seen = [], set()
@@ -216,7 +228,10 @@ def tasks(suite: str) -> list:
             if name in seen:
                 name = f"{name}_{i}"
             seen.add(name)
-            out.append(LiberoTask(name, t.language, objects, goal, i, t.name, bddl))
+            wording = " ".join(p["language_instruction"])
+            reworded = base is not None and i < len(base) and wording != base[i].wording
+            out.append(LiberoTask(name, wording if reworded else t.language, objects, goal, i, t.name, bddl,
+                                  wording))
         _TASKS[suite] = out
     return _TASKS[suite]
 
@@ -531,8 +546,8 @@ class LiberoEnv:
     # ---------------------------------------------------------------- scripted expert
     def _plan(self) -> list:
         """The expert's ops: one pick-and-place per "on"/"in" goal predicate; the others (open, close, turnon)
-        have no script yet, so a task with them gets none and the expert holds still. Measured on libero_spatial
-        and libero_object; libero_goal's and libero_10's pick-and-place tasks are untested."""
+        have no script yet, so a task with them gets none and the expert holds still (libero_goal's and
+        libero_10's tasks that open, close or turn on a fixture)."""
         if any(g[0] not in ("on", "in") or len(g) != 3 for g in self.task.goal):
             return []
         return [_Op(g[0], g[1], g[2]) for g in self.task.goal]

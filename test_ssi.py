@@ -2464,6 +2464,10 @@ def test_libero_env_task_records():
     assert spatial[0].goal == [["on", "akita_black_bowl_1", "plate_1"]]
     assert libero_env.tasks("libero_object")[0].objects == ["alphabet soup", "basket"]
     assert {"libero_object_swap", "libero_spatial_lan"} <= set(libero_env.suites())
+    # a LIBERO-PRO suite that rewords the instruction gets the new wording, one that moves objects the same words
+    assert libero_env.base_suite("libero_spatial_lan") == "libero_spatial"
+    assert libero_env.tasks("libero_spatial_lan")[0].instruction.startswith("lift the black bowl")
+    assert [t.instruction for t in libero_env.tasks("libero_spatial_swap")] == [t.instruction for t in spatial]
     with pytest.raises(ValueError, match="unknown libero_spatial task 10; valid: 0-9"):
         libero_env.make_env("libero_spatial", 10)
 
