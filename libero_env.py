@@ -332,26 +332,35 @@ class LiberoEnv:
         self.suite, self.task, self.robot, self.cfg = suite, task, robot, cfg
         self.image_size, self.max_steps = image_size, max_steps
         # ControlEnv, not OffScreenRenderEnv: that one always builds robosuite's renderer; we render ourselves
-        # (lazily). hard_reset=False keeps one model for the env's life, so a reset costs ~0.1 s and not a rebuild.
+        # (lazily). hard_reset=False keeps the model across resets to LIBERO's init states (~0.1 s, not a rebuild).
         self._env = ControlEnv(bddl_file_name=task.bddl, robots=["Panda"], use_camera_obs=False,
                                has_renderer=False, has_offscreen_renderer=False, hard_reset=False,
                                ignore_done=True, horizon=10 ** 9)
         self._raw = self._env.env
-        self.model, self.data = self._raw.sim.model._model, self._raw.sim.data._data
-        m = self.model
         self.cameras = list(cameras) if render else []
         self.renderer, self._view = None, None
-        if self.cameras:
-            m.vis.quality.offsamples = cfg.offsamples
-            m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), image_size)
-            m.vis.global_.offheight = max(int(m.vis.global_.offheight), image_size)
-            self.renderer = mujoco.Renderer(m, image_size, image_size)
-            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = cfg.shadows
-            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = cfg.reflections
-            self._view = mujoco.MjData(m)
         self._rng = random.Random(seed)
         self._init_states = None
         self._t, self._ops = 0, None
+        self._bind()
+        if len(self.movable) > STATE_OBJECTS:
+            raise ValueError(f"{task.name} has {len(self.movable)} movable objects; state() holds {STATE_OBJECTS}")
+
+    def _bind(self) -> None:
+        """Reads robosuite's current model: its MjModel and MjData, our renderer on them and the ids the expert
+        uses. A fresh placement rebuilds the model (reset), so this runs again after one."""
+        self.model, self.data = self._raw.sim.model._model, self._raw.sim.data._data
+        m, cfg = self.model, self.cfg
+        if self.renderer is not None:
+            self.renderer.close()
+        if self.cameras:
+            m.vis.quality.offsamples = cfg.offsamples
+            m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), self.image_size)
+            m.vis.global_.offheight = max(int(m.vis.global_.offheight), self.image_size)
+            self.renderer = mujoco.Renderer(m, self.image_size, self.image_size)
+            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = cfg.shadows
+            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = cfg.reflections
+            self._view = mujoco.MjData(m)
         self._boxes: dict = {}
         self._parent = m.body_parentid.tolist()
         self._geom_body = m.geom_bodyid.tolist()
@@ -365,8 +374,6 @@ class LiberoEnv:
         self._gripper_bodies = {b for b in range(m.nbody)
                                 if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "").startswith("gripper0_")}
         self.movable = list(self._raw.objects_dict)   # LIBERO's movable objects, in its order
-        if len(self.movable) > STATE_OBJECTS:
-            raise ValueError(f"{task.name} has {len(self.movable)} movable objects; state() holds {STATE_OBJECTS}")
 
     @property
     def n_init_states(self) -> int:
@@ -397,7 +404,14 @@ class LiberoEnv:
                 self._rng = random.Random(f"{self.suite}/{self.task.name}/{seed}")
             # LIBERO's placement samplers draw from numpy's global generator, which env.seed seeds
             self._env.seed(self.cfg.fresh_seed_base + self._rng.randrange(2 ** 30))
-            self._env.reset()
+            # a rebuilt model: a reset that keeps it places objects that stand on a fixture wrongly (libero_spatial's
+            # bowl on the stove lands beside the table, x -0.68, and falls to the floor)
+            self._raw.hard_reset = True
+            try:
+                self._env.reset()
+            finally:
+                self._raw.hard_reset = False
+            self._bind()
         hold = torch.zeros(7, dtype=torch.float64)
         hold[6] = -1.0
         for _ in range(self.cfg.settle_steps):
