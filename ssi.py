@@ -1185,18 +1185,19 @@ EVAL_BATCH = 20   # rollouts of a task stepped in lockstep by default: a whole d
 LIBERO_EVAL_BATCH = 5   # a LIBERO env with its renderer holds ~1 GB (726k-vertex scenes): 20 would need 20 GB
 
 
+def perturbs(suite: str, base: str) -> bool:
+    """Whether a run of LIBERO suite `base` may be evaluated on `suite`: a LIBERO-PRO perturbation of it
+    (libero_env.base_suite: libero_spatial_lan, ..._swap, ...) with as many tasks, task i for task i, and installed
+    (LIBERO-PRO ships the files of only some)."""
+    try:
+        return env_module(base).base_suite(suite) == base and len(suite_tasks(suite)) == len(suite_tasks(base))
+    except (OSError, ValueError):    # its BDDL files are not installed, or no such suite
+        return False
+
+
 def perturbations(suite: str) -> list[str]:
-    """The LIBERO-PRO suites a run of LIBERO suite `suite` may be evaluated on: named after it (libero_spatial_lan,
-    ..._swap, ...), with as many tasks, task i for task i, and installed (LIBERO-PRO ships the files of only some)."""
-    n, out = len(suite_tasks(suite)), []
-    for s in env_module(suite).suites():
-        if s.startswith(suite + "_"):
-            try:
-                if len(suite_tasks(s)) == n:
-                    out.append(s)
-            except OSError:    # its BDDL files are not installed
-                continue
-    return out
+    """The LIBERO-PRO suites a run of LIBERO suite `suite` may be evaluated on (perturbs)."""
+    return [s for s in env_module(suite).suites() if perturbs(s, suite)]
 
 
 def check_eval_suite(tc: TrainConfig, suite: str) -> None:
@@ -1206,10 +1207,11 @@ def check_eval_suite(tc: TrainConfig, suite: str) -> None:
     if tc.variant == "replay":
         raise ValueError(f"--suite {suite}: the replay rung replays its demonstrations on their own initial states, "
                          f"so only on its own suite; valid: {tc.suite}")
+    if on_libero(tc.suite) and perturbs(suite, tc.suite):
+        return
     valid = [tc.suite] + (perturbations(tc.suite) if on_libero(tc.suite) else [])
-    if suite not in valid:
-        raise ValueError(f"--suite {suite}: a run of {tc.suite} is evaluated on its own suite or on a LIBERO-PRO "
-                         f"perturbation of it with as many tasks; valid: {', '.join(valid)}")
+    raise ValueError(f"--suite {suite}: a run of {tc.suite} is evaluated on its own suite or on a LIBERO-PRO "
+                     f"perturbation of it with as many tasks; valid: {', '.join(valid)}")
 
 
 def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sampler: str | None = None,
