@@ -190,9 +190,11 @@ class TrainConfig:
     robot: str = "panda"
     tasks: int | None = None        # first N tasks of the suite (None: all ten)
     demos: int = 10                 # demonstrations per task for the planner (the paper's 10-demo setting)
-    perception_demos: int = 12      # labelled videos per task for depth / layout / motion (action-free; ATM uses 45
-                                    # of 50: 12 leaves the planner most of the default run's 45 minutes)
-    held_out: int = 2               # of those, per task, kept out of perception training for its figures
+    videos: int = 10                # action-free labelled videos per task that depth / layout / motion learn from
+                                    # (ATM uses 45 of 50: 10 leaves the planner most of the default run's 45 minutes)
+    video_robots: str = ""          # whose videos those are: embodiments, comma-separated, sharing `videos` evenly
+                                    # (the paper's cross-embodiment protocol); "" = the target robot's own
+    held_out: int = 2               # target-robot videos per task kept out of perception training, for its figures
     variant: str = "ssi"
     preset: str = "cpu"
     seed: int = 0
@@ -1434,10 +1436,17 @@ def task_indices(suite: str, tasks: int | None) -> list[int]:
     return list(range(tasks or n))
 
 
+def robot_seed(robot: str) -> int:
+    """The demonstration seed stream of an embodiment (demo_seed's `seed`): each robot's episodes start from layouts
+    of their own, so videos of five other arms show fifty scenes, not the target robot's ten five times over."""
+    return sim.ROBOTS.index(robot)
+
+
 def collect(suite: str, robot: str, tasks: list[int], episodes: int, out: str, labels: bool = False,
-            seed: int = 0, image_size: int = 128) -> tuple[int, int]:
+            seed: int | None = None, image_size: int = 128) -> tuple[int, int]:
     """Records `episodes` expert rollouts per task into `out`, one file per successful one; returns (kept, tried).
-    On a LIBERO suite they start from fresh seeded placements (its evaluations from LIBERO's fixed initial states).
+    seed: the demonstration seed stream (default: the robot's, robot_seed). On a LIBERO suite they start from fresh
+    seeded placements (its evaluations from LIBERO's fixed initial states).
 
     Files already there are kept (an interrupted collection resumes), and count as kept.
     """
@@ -1446,6 +1455,7 @@ def collect(suite: str, robot: str, tasks: list[int], episodes: int, out: str, l
         raise ValueError(f"--labels: {suite} records no privileged labels yet (depth, boxes and tracks would come "
                          f"from LIBERO's renderer); collect without --labels")
     os.makedirs(out, exist_ok=True)
+    seed = robot_seed(robot) if seed is None else seed
     kept = tried = 0
     bar = tqdm(total=len(tasks) * episodes, desc=f"collect {suite}/{robot}", unit="ep")
     for k in tasks:
@@ -1479,11 +1489,52 @@ def demo_files(folder: str, suite: str, tasks: list[int], per_task: int, skip: i
         files = sorted((f for f in os.listdir(folder) if f.startswith(name + "-") and f.endswith(".pt")),
                        key=lambda f: int(f[len(name) + 1:-3])) if os.path.isdir(folder) else []
         if len(files) < skip + per_task:
+            robot = next((r for r in sim.ROBOTS if os.path.basename(folder) == f"{suite}_{r}"), "panda")
             raise ValueError(f"{folder} holds {len(files)} demonstrations of task {name!r}, {skip + per_task} "
                              f"needed; run: python ssi.py collect --suite {suite}"
+                             f"{'' if robot == 'panda' else f' --robot {robot}'}"
                              f"{'' if on_libero(suite) else ' --labels'} --episodes {skip + per_task}")
         out += [(os.path.join(folder, f), k) for f in files[skip:skip + per_task]]
     return out
+
+
+def video_split(tc: TrainConfig) -> list[tuple[str, int]]:
+    """(robot, videos per task) of the perception modules' training videos: tc.videos shared evenly over
+    tc.video_robots (the first ones take the remainder), or all the target robot's."""
+    robots = tc.video_robots.split(",") if tc.video_robots else [tc.robot]
+    q, r = divmod(tc.videos, len(robots))
+    return [(robot, q + (i < r)) for i, robot in enumerate(robots)]
+
+
+def robot_data(root: str, suite: str, robot: str) -> str:
+    return os.path.join(root, f"{suite}_{robot}")
+
+
+def perception_files(tc: TrainConfig, tasks: list[int], root: str) -> tuple[list, list]:
+    """(train, test) (path, task) lists of the perception modules. Test: the target robot's tc.held_out episodes
+    per task after its planner demonstrations, so every choice of videos is measured on the same target-robot
+    frames. Train: each video robot's first episodes of its folder under root; the target robot's skip the test
+    ones (its first tc.demos are the planner's demonstrations, as in the single-robot setting)."""
+    train = []
+    for robot, n in video_split(tc):
+        folder = robot_data(root, tc.suite, robot)
+        head = min(n, tc.demos) if robot == tc.robot else n
+        train += demo_files(folder, tc.suite, tasks, head)
+        if n > head:
+            train += demo_files(folder, tc.suite, tasks, n - head, skip=tc.demos + tc.held_out)
+    test = demo_files(robot_data(root, tc.suite, tc.robot), tc.suite, tasks, tc.held_out, skip=tc.demos)
+    return train, test or train
+
+
+def episodes_needed(tc: TrainConfig) -> dict[str, int]:
+    """robot -> episodes per task that `train` collects: the planner's demonstrations of the target robot, and for
+    a variant that learns perception its held-out test videos and every video robot's training videos."""
+    need = {tc.robot: tc.demos}
+    if learns_perception(tc):
+        need[tc.robot] += tc.held_out
+        for robot, n in video_split(tc):
+            need[robot] = need.get(robot, 0) + (max(0, n - tc.demos) if robot == tc.robot else n)
+    return need
 
 
 def load_labelled(path: str) -> dict:
@@ -1510,45 +1561,40 @@ def cmd_collect(a) -> int:
 # runs/_perception/, and copied into each run folder.
 
 CACHE_VERSION = 2   # a cache of another version is rebuilt, not misread
-PERCEPTION_FIELDS = ("suite", "robot", "preset", "perception_demos", "depth_steps", "layout_steps", "motion_steps",
-                     "perception_batch", "frame_stride", "motion_stride", "motion_size", "text_backend")
+PERCEPTION_FIELDS = ("suite", "robot", "preset", "videos", "video_robots", "held_out", "depth_steps", "layout_steps",
+                     "motion_steps", "perception_batch", "frame_stride", "motion_stride", "motion_size", "text_backend")
 
 
 def files_key(files: list[tuple[str, int]]) -> str:
-    """The episode files' names and sizes, hashed: re-collected demonstrations get new perception weights and SSI
-    caches instead of silently reusing those made from the old ones."""
-    names = [(os.path.basename(p), os.path.getsize(p)) for p, _ in files]
+    """The episode files' folders, names and sizes, hashed: re-collected demonstrations get new perception weights
+    and SSI caches instead of silently reusing those made from the old ones (the folder names the robot)."""
+    names = [(os.path.basename(os.path.dirname(p)), os.path.basename(p), os.path.getsize(p)) for p, _ in files]
     return hashlib.sha1(json.dumps(names).encode()).hexdigest()[:10]
 
 
-def perception_dir(tc: TrainConfig, tasks: list[int], data: str) -> str:
-    """One folder per perception setting: what it was trained from and how (a hash of those fields and files)."""
+def perception_dir(tc: TrainConfig, tasks: list[int], root: str) -> str:
+    """One folder per perception setting: what it was trained from and how (a hash of those fields and files),
+    named by the suite and the robots whose videos it learnt from."""
     try:
-        files = demo_files(data, tc.suite, tasks, tc.perception_demos)
+        files = [f for part in perception_files(tc, tasks, root) for f in part]
     except ValueError:    # a planner of RGB only (dp) may run on fewer episodes than perception needs
         files = []
     key = json.dumps([getattr(tc, f) for f in PERCEPTION_FIELDS] + [len(tasks), files_key(files)])
-    return os.path.join("runs", "_perception", f"{tc.suite}-{tc.robot}-{hashlib.sha1(key.encode()).hexdigest()[:10]}")
+    robots = "+".join(robot for robot, _ in video_split(tc))
+    return os.path.join("runs", "_perception", f"{tc.suite}-{robots}-{hashlib.sha1(key.encode()).hexdigest()[:10]}")
 
 
-def held_out(tc: TrainConfig) -> int:
-    return max(0, min(tc.held_out, tc.perception_demos - 1))
-
-
-def run_perception_stage(stage: str, tc: TrainConfig, cfgs: dict, data: str, tasks: list[int], device) -> None:
-    pdir = perception_dir(tc, tasks, data)
+def run_perception_stage(stage: str, tc: TrainConfig, cfgs: dict, root: str, tasks: list[int], device) -> None:
+    pdir = perception_dir(tc, tasks, root)
     path = os.path.join(pdir, f"{stage}.pt")
-    if not build_once(path, lambda: train_perception_stage(stage, tc, cfgs, data, tasks, device, path)):
+    if not build_once(path, lambda: train_perception_stage(stage, tc, cfgs, root, tasks, device, path)):
         print(f"{stage}: reusing {path}")
 
 
-def train_perception_stage(stage: str, tc: TrainConfig, cfgs: dict, data: str, tasks: list[int], device,
+def train_perception_stage(stage: str, tc: TrainConfig, cfgs: dict, root: str, tasks: list[int], device,
                            path: str) -> None:
     log = RunLog(os.path.join(os.path.dirname(path), "log.jsonl"))
-    n_test = held_out(tc)
-    train_files = demo_files(data, tc.suite, tasks, tc.perception_demos - n_test)
-    test_files = demo_files(data, tc.suite, tasks, n_test, skip=tc.perception_demos - n_test) if n_test else \
-        train_files
+    train_files, test_files = perception_files(tc, tasks, root)
     t0 = time.time()
     if stage in ("depth", "layout"):
         train, test = frame_set(train_files, tc.frame_stride), frame_set(test_files, tc.frame_stride)
@@ -1583,11 +1629,13 @@ def train_config(a) -> tuple[TrainConfig, dict]:
     """`train`'s flags → the run's TrainConfig and module configs (all stored in its config.json)."""
     tc = TrainConfig(suite=a.suite, robot=a.robot, tasks=a.tasks, demos=a.demos, variant=a.variant,
                      preset=a.preset, seed=a.seed, actions=a.actions)
-    for field in ("steps", "batch", "perception_demos", "curve_every", "curve_episodes"):
+    for field in ("steps", "batch", "videos", "curve_every", "curve_episodes"):
         if getattr(a, field):
             setattr(tc, field, getattr(a, field))
     if a.perception_steps:
         tc.depth_steps = tc.layout_steps = tc.motion_steps = a.perception_steps
+    if a.video_robots and a.video_robots != [tc.robot]:   # the target's own videos are the default, one setting
+        tc.video_robots = ",".join(a.video_robots)
     if a.shift is not None:
         tc.shift = a.shift / 128
     if a.state_shift is not None:
@@ -1621,7 +1669,7 @@ def cmd_train(a) -> int:
         raise ValueError("--device cuda: no CUDA device is available here; valid: cpu")
     rank, world = distributed()
     tasks = task_indices(tc.suite, tc.tasks)
-    data = os.path.join(a.data, f"{tc.suite}_{tc.robot}")
+    data = robot_data(a.data, tc.suite, tc.robot)
     stages = ["collect", "depth", "layout", "motion", "planner"] if a.stage == "all" else [a.stage]
     if a.stage == "all" and not learns_perception(tc):
         stages = ["collect", "planner"]   # dp reads RGB + proprio, state no image, oracle labels: no perception
@@ -1633,17 +1681,18 @@ def cmd_train(a) -> int:
         save_config(run, tc, cfgs, a.resume)
         for stage in stages:
             if stage == "collect":
-                kept, tried = collect(tc.suite, tc.robot, tasks, max(tc.perception_demos, tc.demos), data,
-                                      labels=not on_libero(tc.suite))
-                print(f"expert success: {kept}/{tried}")
+                for robot, n in episodes_needed(tc).items():
+                    kept, tried = collect(tc.suite, robot, tasks, n, robot_data(a.data, tc.suite, robot),
+                                          labels=not on_libero(tc.suite))
+                    print(f"expert success{'' if robot == tc.robot else f' ({robot} videos)'}: {kept}/{tried}")
             elif stage in ("depth", "layout", "motion"):
-                run_perception_stage(stage, tc, cfgs, data, tasks, device)
+                run_perception_stage(stage, tc, cfgs, a.data, tasks, device)
             elif stage == "replay":   # the run keeps what it replays: each demonstration's seed and actions
                 eps = [load_file(path, "episode") for path, _ in demo_files(data, tc.suite, tasks, tc.demos)]
                 atomic_save({t.name: [(e["seed"], e["actions"]) for e in eps if e["task"] == t.name]
                              for t in (suite_tasks(tc.suite)[k] for k in tasks)}, os.path.join(run, "replay.pt"))
         if "planner" in stages and learns_perception(tc):
-            pdir = perception_dir(tc, tasks, data)
+            pdir = perception_dir(tc, tasks, a.data)
             for name in ("depth", "layout", "motion"):
                 src = os.path.join(pdir, f"{name}.pt")
                 if not os.path.exists(src):
@@ -1658,7 +1707,7 @@ def cmd_train(a) -> int:
         files = demo_files(data, tc.suite, tasks, tc.demos)
         reads = "oracle" if tc.variant == "oracle" else sampling_of(tc.variant) if reads_ssi(pcfg) else \
             "state" if pcfg.state_dim else "rgb"
-        cache_path = os.path.join(perception_dir(tc, tasks, data), f"ssi{CACHE_VERSION}-{reads}"
+        cache_path = os.path.join(perception_dir(tc, tasks, a.data), f"ssi{CACHE_VERSION}-{reads}"
                                   f"-d{tc.demos}-s{tc.seed}-{pcfg.image_size}-{files_key(files)}.pt")
         def build_cache():
             atomic_save(build_ssi_cache(composer_of(run, cfgs, tc, device), files, tc.suite, pcfg, device, tc.seed,
@@ -1769,13 +1818,18 @@ def unet_name(down_dims) -> str:
 
 
 def perception_name(tc: TrainConfig) -> str:
-    """The perception training budgets the variant's planner read, e.g. 'depth500-layout750-motion7000'; 'none'
-    for one that reads no SSI (dp, state, replay), 'oracle' for the oracle's privileged labels."""
+    """The perception training budgets the variant's planner read, e.g. 'depth500-layout750-motion7000', and the
+    videos when they are not the target robot's ten ('…-videos:arx5×10,ur5×10'); 'none' for one that reads no SSI
+    (dp, state, replay), 'oracle' for the oracle's privileged labels."""
     if tc.variant == "oracle":
         return "oracle"
     if not reads_ssi(module_configs(tc)["planner"]):
         return "none"
-    return f"depth{tc.depth_steps}-layout{tc.layout_steps}-motion{tc.motion_steps}"
+    name = f"depth{tc.depth_steps}-layout{tc.layout_steps}-motion{tc.motion_steps}"
+    split = video_split(tc)
+    if split != [(tc.robot, TrainConfig.videos)]:   # videos other than the target robot's own ten
+        name += "-videos:" + ",".join(f"{robot}×{n}" for robot, n in split)
+    return name
 
 
 def result_setting(tc: TrainConfig, pcfg, sampler: str | None = None, action_steps: int | None = None) -> dict:
@@ -2159,6 +2213,8 @@ def cmd_protocol(a) -> int:
             args += ["--grid", str(a.grid)] if a.grid else []
             args += ["--keypoints", str(a.keypoints)] if a.keypoints else []
             args += ["--lr", f"{a.lr:g}"] if a.lr else []
+            args += ["--videos", str(a.videos)] if a.videos else []
+            args += ["--video-robots", ",".join(a.video_robots)] if a.video_robots else []
             tc, cfgs = train_config(build_parser().parse_args(args))
             setting = result_setting(tc, cfgs["planner"])   # what its eval will write
             if os.path.exists(result_path({"setting": setting, "seed": seed, "eval_seed": 0})):
@@ -2319,6 +2375,15 @@ def _unet(s: str) -> tuple[int, ...]:
     return dims
 
 
+def _robots(s: str) -> list[str]:
+    robots = s.split(",")
+    bad = [r for r in robots if r not in sim.ROBOTS]
+    if bad or len(set(robots)) < len(robots):
+        what = f"unknown robot {bad[0]!r}" if bad else f"{s!r} names a robot twice"
+        raise argparse.ArgumentTypeError(f"{what}; valid: comma-separated {', '.join(sim.ROBOTS)}")
+    return robots
+
+
 def _lr(s: str) -> float:
     try:
         v = float(s)
@@ -2361,13 +2426,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="ssi.py", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
 
-    def common(q, suite="spatial"):
-        q.add_argument("--suite", default=suite, choices=suite_names())
+    def common(q, seed=0, seed_help="training seed"):
+        q.add_argument("--suite", default="spatial", choices=suite_names())
         q.add_argument("--robot", default="panda", choices=list(sim.ROBOTS))
-        q.add_argument("--seed", type=_nonneg, default=0)
+        q.add_argument("--seed", type=_nonneg, default=seed, help=seed_help)
 
     q = sub.add_parser("collect", help="record scripted-expert demonstrations")
-    common(q)
+    common(q, None, "demonstration seed stream (default: the robot's own, as train collects them)")
     q.add_argument("--episodes", type=_positive, default=50, help="episodes per task")
     q.add_argument("--tasks", type=_positive, default=None, help="first N tasks of the suite (default: all)")
     q.add_argument("--out", default=None, help="folder (default data/<suite>_<robot>)")
@@ -2398,8 +2463,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS,
                    help="what the planner predicts: the tool positions the demonstrations commanded (default), "
                         "their delta actions, or the positions relative to the tool when the chunk is planned")
-    q.add_argument("--perception-demos", type=_positive, default=None,
-                   help=f"labelled videos per task for depth/layout/motion (default {TrainConfig.perception_demos})")
+    q.add_argument("--videos", type=_positive, default=None,
+                   help=f"action-free videos per task that depth/layout/motion learn from, shared evenly over "
+                        f"--video-robots (default {TrainConfig.videos})")
+    q.add_argument("--video-robots", type=_robots, default=None, metavar="R1,R2,...",
+                   help="whose videos: embodiments, comma-separated, e.g. arx5,ur5,xarm7,kinova,viperx or hand "
+                        "(default: the target --robot's own); the planner's demonstrations stay the target's")
     q.add_argument("--perception-steps", type=_positive, default=None,
                    help="training steps of each perception module (default: the config's)")
     q.add_argument("--shift", type=_shift_px, default=None, metavar="PX",
@@ -2448,6 +2517,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--keypoints", type=_positive, default=None, help="planner keypoints (default: none)")
     q.add_argument("--lr", type=_lr, default=None, help="planner peak learning rate (default: the preset's)")
     q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS)
+    q.add_argument("--videos", type=_positive, default=None, help="perception's videos per task (default 10)")
+    q.add_argument("--video-robots", type=_robots, default=None, metavar="R1,R2,...",
+                   help="whose videos perception learns from (default: the target robot's own)")
     q.add_argument("--device", default="cpu")
 
     q = sub.add_parser("table", help="the results table from results/*.json")

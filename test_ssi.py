@@ -1714,7 +1714,7 @@ def test_bench_json_names_the_machine_it_measured(capsys):
 ROOT = os.path.dirname(os.path.abspath(__file__))
 
 
-TINY = ["--suite", "goal", "--tasks", "2", "--demos", "2", "--perception-demos", "3", "--perception-steps", "20"]
+TINY = ["--suite", "goal", "--tasks", "2", "--demos", "2", "--videos", "2", "--perception-steps", "20"]
 
 
 def _cli(args, cwd, timeout=600, module=("ssi.py",), threads=2):
@@ -1781,16 +1781,76 @@ def test_ssi_eval_seeds_never_overlap_demo_seeds():
 
 
 def test_ssi_recollected_demonstrations_get_a_new_perception_folder(tmp_path):
-    tc, tasks = ssi.TrainConfig(suite="goal", perception_demos=2), [0, 1]
+    tc, tasks = ssi.TrainConfig(suite="goal", demos=1, videos=1, held_out=1), [0, 1]
+    data = tmp_path / "goal_panda"
+    data.mkdir()
     for k in tasks:
         for i in range(3):
-            (tmp_path / f"{sim.SUITES['goal'][k].name}-{i}.pt").write_bytes(b"x" * 10)
+            (data / f"{sim.SUITES['goal'][k].name}-{i}.pt").write_bytes(b"x" * 10)
     first = ssi.perception_dir(tc, tasks, str(tmp_path))
     assert ssi.perception_dir(tc, tasks, str(tmp_path)) == first
-    (tmp_path / f"{sim.SUITES['goal'][1].name}-2.pt").write_bytes(b"x" * 11)   # not one perception reads
+    (data / f"{sim.SUITES['goal'][1].name}-2.pt").write_bytes(b"x" * 11)   # not one perception reads
     assert ssi.perception_dir(tc, tasks, str(tmp_path)) == first
-    (tmp_path / f"{sim.SUITES['goal'][1].name}-1.pt").write_bytes(b"x" * 11)   # re-collected
+    (data / f"{sim.SUITES['goal'][1].name}-1.pt").write_bytes(b"x" * 11)   # re-collected
     assert ssi.perception_dir(tc, tasks, str(tmp_path)) != first
+
+
+def test_ssi_perception_videos_from_other_embodiments_are_measured_on_the_target_robot(tmp_path):
+    """The paper's cross-embodiment protocol (§IV-C): perception learns from videos of the robots --video-robots
+    names, shared evenly; the planner's demonstrations and perception's held-out test videos stay the target's."""
+    tasks, name = [0, 1], [t.name for t in sim.SUITES["spatial"][:2]]
+    for robot, n in (("panda", 15), ("arx5", 4), ("hand", 4)):
+        (tmp_path / f"spatial_{robot}").mkdir()
+        for k in tasks:
+            for i in range(n):
+                (tmp_path / f"spatial_{robot}" / f"{name[k]}-{i}.pt").write_bytes(b"x")
+
+    def files(**kw):
+        tc = ssi.TrainConfig(demos=3, held_out=2, **kw)
+        train, test = ssi.perception_files(tc, tasks, str(tmp_path))
+        assert test == [(str(tmp_path / "spatial_panda" / f"{name[k]}-{i}.pt"), k) for k in tasks for i in (3, 4)]
+        return {(os.path.basename(os.path.dirname(p)), int(p.rsplit("-", 1)[1][:-3]), k) for p, k in train}, tc
+    own, tc_own = files(videos=3)                                           # the target's own: its demonstrations
+    assert own == {("spatial_panda", i, k) for i in range(3) for k in tasks}
+    zero, tc_zero = files(videos=6, video_robots="arx5,hand")               # zero-shot: none of the target's
+    assert zero == {(f"spatial_{r}", i, k) for r in ("arx5", "hand") for i in range(3) for k in tasks}
+    few, tc_few = files(videos=7, video_robots="arx5,hand,panda")           # the remainder goes to the first
+    assert few == {("spatial_arx5", i, k) for i in range(3) for k in tasks} | \
+        {(f"spatial_{r}", i, k) for r in ("hand", "panda") for i in range(2) for k in tasks}
+    full, tc_full = files(videos=8)                                         # the target's, skipping its test videos
+    assert full == {("spatial_panda", i, k) for i in (0, 1, 2, 5, 6, 7, 8, 9) for k in tasks}
+    assert ssi.episodes_needed(tc_zero) == {"panda": 5, "arx5": 3, "hand": 3}
+    assert ssi.episodes_needed(tc_full) == {"panda": 10}
+    assert ssi.episodes_needed(ssi.TrainConfig(variant="dp", videos=50, video_robots="ur5")) == {"panda": 10}
+    dirs = [ssi.perception_dir(tc, tasks, str(tmp_path)) for tc in (tc_own, tc_zero, tc_few, tc_full)]
+    assert len(set(dirs)) == 4 and os.path.basename(dirs[1]).startswith("spatial-arx5+hand-")
+    names = [ssi.perception_name(tc) for tc in (ssi.TrainConfig(), tc_zero, tc_full)]
+    assert names[0] == "depth500-layout750-motion3500" and names[1].endswith("-videos:arx5×3,hand×3")
+    assert names[2].endswith("-videos:panda×8")
+    with pytest.raises(ValueError, match=r"spatial_arx5 holds 4 .* --robot arx5 --labels --episodes 5"):
+        ssi.perception_files(ssi.TrainConfig(videos=5, video_robots="arx5"), tasks, str(tmp_path))
+
+
+def test_ssi_train_collects_and_learns_from_other_embodiments_videos(tmp_path):
+    base = [*TINY, "--video-robots", "arx5,hand", "--out", "runs/x"]
+    r = _cli(["train", *base, "--stage", "collect"], tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "expert success: 8/8" in r.stdout and "expert success (arx5 videos): 2/2" in r.stdout
+    assert len(os.listdir(tmp_path / "data" / "goal_hand")) == 2   # one video per task each, of their own layouts
+    r = _cli(["train", *base, "--stage", "depth"], tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    folders = os.listdir(tmp_path / "runs" / "_perception")
+    assert len(folders) == 1 and folders[0].startswith("goal-arx5+hand-")
+    assert os.path.exists(tmp_path / "runs" / "_perception" / folders[0] / "depth.pt")
+
+
+def test_ssi_collect_gives_each_robot_layouts_of_its_own(tmp_path):
+    kept, tried = ssi.collect("spatial", "arx5", [0], 1, str(tmp_path))
+    seed = ssi.demo_seed(0, 0, ssi.robot_seed("arx5"))
+    assert (kept, tried) == (1, 1) and ssi.robot_seed("panda") == 0 < seed
+    ep = torch.load(tmp_path / f"{sim.SUITES['spatial'][0].name}-{seed}.pt", weights_only=True)
+    assert ep["robot"] == "arx5" and ep["seed"] == seed
+
 
 @pytest.mark.parametrize("args, needle", [
     (["collect", "--suite", "nope"], "'nope'"),
@@ -1804,6 +1864,8 @@ def test_ssi_recollected_demonstrations_get_a_new_perception_folder(tmp_path):
     (["train", "--grid", "3"], "grid 3"),
     (["train", "--shift", "-3"], "'-3'"),
     (["train", "--lr", "0"], "'0'"),
+    (["train", "--video-robots", "ur5,r2d2"], "'r2d2'"),
+    (["train", "--video-robots", "ur5,ur5"], "'ur5,ur5'"),
 ])
 def test_ssi_cli_bad_input_is_one_line_exit_2(args, needle, tmp_path):
     r = _cli(args, tmp_path, timeout=120)
@@ -2513,8 +2575,8 @@ def test_libero_env_through_ssi_collect_train_eval(tmp_path):
     name = libero_env.tasks("libero_spatial")[0].name
     ep = torch.load(tmp_path / "data" / "libero_spatial_panda" / f"{name}-0.pt", weights_only=True)
     assert ep["suite"] == "libero_spatial" and ep["state"].shape[1] == libero_env.STATE_DIM and ep["success"]
-    r = cli(["train", "--suite", "libero_spatial", "--tasks", "1", "--demos", "2", "--perception-demos", "2",
-             "--variant", "dp", "--steps", "3", "--out", "runs/dp"])
+    r = cli(["train", "--suite", "libero_spatial", "--tasks", "1", "--demos", "2", "--variant", "dp", "--steps", "3",
+             "--out", "runs/dp"])
     assert r.returncode == 0, r.stderr[-3000:]
     r = cli(["eval", "--run", "runs/dp", "--episodes", "1"])
     assert r.returncode == 0, r.stderr[-3000:]
