@@ -24,6 +24,9 @@ Proprio, as in sim.py: tool (grip site) position (3), its rotation matrix column
 (1), the 7 arm joint positions (7) -> PROPRIO_DIM = 17.
 Privileged state (env.state()): per movable object in LIBERO's object order its body position (3) and rotation
 columns 0-1 (6), zero-padded to STATE_OBJECTS = 12 objects -> STATE_DIM = 108.
+LIBERO's demonstration files (robomimic's HDF5 layout; ssi.py reads and writes them) keep the robot's state as obs
+ee_pos, ee_ori, gripper_states and joint_states: robomimic_proprio turns them into the proprio above,
+robomimic_obs back, and env.robomimic_record() is what a step adds for them (MuJoCo state, finger positions).
 
 Initial states: reset(options={"init_state": i}) starts from LIBERO's fixed state i (evaluation); reset(seed=s)
 draws a fresh placement from the task's BDDL regions (demonstrations: LIBERO's samplers, seeded per task and seed,
@@ -40,6 +43,8 @@ Public API
     env.expert_action() -> (7,) float32;  env.replan_expert();  env.success() -> bool;  env.proprio() -> (17,)
     env.state() -> (STATE_DIM,) float32;  env.object_positions() -> name -> xyz (3,) float64;  env.close()
     env.suite, env.task, env.robot, env.cameras, env.image_size, env.max_steps, env.n_init_states
+    env.robomimic_record() -> {"states", "gripper_states"};  env.model_xml() -> str (the scene's MJCF)
+    robomimic_proprio(obs) -> (T, 17);  robomimic_obs(proprio, gripper_states) -> LIBERO's obs of the robot
     expert_stats(suite, tasks=None, episodes=5, init_states=False) -> task name -> {success, mean_steps, max_steps}
     command line: python libero_env.py libero_object --episodes 5 [--tasks 0 3] [--init-states]
 
@@ -120,6 +125,7 @@ class LiberoTask:
     libero_name: str = ""  # LIBERO's own task name
     bddl: str = ""         # path of the task's BDDL file
     wording: str = ""      # the instruction as the BDDL file words it
+    problem: str = ""      # the BDDL file's problem: the key of LIBERO's env class (TASK_MAPPING)
 
     @property
     def plan(self) -> list:
@@ -231,7 +237,7 @@ def tasks(suite: str) -> list:
             wording = " ".join(p["language_instruction"])
             reworded = base is not None and i < len(base) and wording != base[i].wording
             out.append(LiberoTask(name, wording if reworded else t.language, objects, goal, i, t.name, bddl,
-                                  wording))
+                                  wording, p["problem_name"]))
         _TASKS[suite] = out
     return _TASKS[suite]
 
@@ -260,9 +266,49 @@ def _rot_vec(R: torch.Tensor) -> torch.Tensor:
     return w
 
 
+def _rot_mat(w: torch.Tensor) -> torch.Tensor:
+    """(N, 3) axis-angle -> (N, 3, 3) rotations (Rodrigues' formula; any angle, the inverse of _rot_vec)."""
+    w = w.double()
+    angle = w.norm(dim=1, keepdim=True)
+    k = w / angle.clamp_min(1e-12)
+    K = torch.zeros(len(w), 3, 3, dtype=torch.float64)
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K = K - K.transpose(1, 2)
+    s, c = angle.sin()[..., None], angle.cos()[..., None]
+    return torch.eye(3, dtype=torch.float64) + s * K + (1 - c) * K @ K
+
+
 def _wrap_half(a: float) -> float:
     """Angle modulo pi into [-pi/2, pi/2): two-finger grasps are symmetric under a half turn."""
     return (a + math.pi / 2) % math.pi - math.pi / 2
+
+
+# ---------------------------------------------------------------------------------------------- LIBERO's files
+# LIBERO's obs of the robot (scripts/create_dataset.py, which made its released datasets, from robosuite's
+# observations): ee_pos = robot0_eef_pos, the grip site's position (our proprio's); ee_ori = robot0_eef_quat as
+# axis-angle, the orientation of the hand BODY robot0_right_hand, not of the grip site; ee_states = both;
+# gripper_states = robot0_gripper_qpos, the two finger joints; joint_states = robot0_joint_pos, the 7 arm joints.
+# The grip site is the hand turned a quarter about its z axis (R_site = R_hand @ HAND_TO_SITE, measured on LIBERO's
+# Panda, the same in every pose).
+HAND_TO_SITE = torch.tensor([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def robomimic_proprio(obs: dict) -> torch.Tensor:
+    """LIBERO's obs of the robot (tensors ee_pos (T, 3), ee_ori (T, 3), gripper_states (T, 2), joint_states (T, 7))
+    -> (T, PROPRIO_DIM) float32 proprio, as env.proprio() gives it."""
+    R = _rot_mat(obs["ee_ori"]) @ HAND_TO_SITE
+    grip = obs["gripper_states"][:, :1].double() - obs["gripper_states"][:, 1:2].double()
+    return torch.cat([obs["ee_pos"].double(), R[:, :, 0], R[:, :, 1], grip, obs["joint_states"].double()], 1).float()
+
+
+def robomimic_obs(proprio: torch.Tensor, gripper_states: torch.Tensor) -> dict:
+    """(T, PROPRIO_DIM) proprio and the finger joints (T, 2) -> LIBERO's obs of the robot (float64), the inverse of
+    robomimic_proprio."""
+    c0, c1 = proprio[:, 3:6].double(), proprio[:, 6:9].double()
+    R = torch.stack([c0, c1, torch.linalg.cross(c0, c1)], 2) @ HAND_TO_SITE.T
+    ee_pos, ee_ori = proprio[:, :3].double(), torch.stack([_rot_vec(r) for r in R])
+    return {"ee_pos": ee_pos, "ee_ori": ee_ori, "ee_states": torch.cat([ee_pos, ee_ori], 1),
+            "gripper_states": gripper_states.double(), "joint_states": proprio[:, 10:17].double()}
 
 
 # ---------------------------------------------------------------------------------------------- environment
@@ -485,6 +531,19 @@ class LiberoEnv:
         q = torch.from_numpy(self.data.qpos)
         grip = q[self._fingers[0]] - q[self._fingers[1]]      # the Panda's fingers move +/- from the centre
         return torch.cat([p, R[:, 0], R[:, 1], grip.view(1), q[self._arm]]).float()
+
+    def robomimic_record(self) -> dict:
+        """What a step of LIBERO's demonstration files holds beyond the proprio: "states", robosuite's flattened
+        MuJoCo state (time, qpos, qvel; float64), and "gripper_states", the two finger joints (sim.record_episode's
+        extra, ssi.write_hdf5's input)."""
+        d = self.data
+        return {"states": torch.cat([torch.tensor([d.time], dtype=torch.float64), torch.from_numpy(d.qpos),
+                                     torch.from_numpy(d.qvel)]),
+                "gripper_states": torch.from_numpy(d.qpos[self._fingers]).clone()}
+
+    def model_xml(self) -> str:
+        """The scene's MJCF (a demonstration file's model_file: a fresh placement rebuilds the model)."""
+        return self._raw.sim.model.get_xml()
 
     def state(self) -> torch.Tensor:
         """(STATE_DIM,) privileged state: each movable object's body position and rotation columns 0-1 in LIBERO's

@@ -1211,7 +1211,7 @@ def make_env(suite: str, task, robot: str = "panda", image_size: int = 128, seed
                max_steps or STEP_LIMITS[suite], cfg)
 
 
-def record_episode(env: Env, seed: int, labels: bool = False) -> dict:
+def record_episode(env: Env, seed: int, labels: bool = False, extra=None) -> dict:
     """Roll out the scripted expert from reset(seed) until it ends (success, instability or the step limit) and
     return the episode of T steps as a dict; step t pairs the observation at t with the expert's action from it:
         suite, task, instruction, robot: str;  seed: int;  success: bool (info["success"] of the last step)
@@ -1220,9 +1220,11 @@ def record_episode(env: Env, seed: int, labels: bool = False) -> dict:
         rgb: list of T lists of V 1-D uint8 tensors, each a lossless PNG of an (H, W, 3) frame (encode_png;
              decode_rgb(ep) -> (T, V, H, W, 3) uint8)
         proprio (T, PROPRIO_DIM) float32;  state (T, STATE_DIM) float32 (env.state());  actions (T, 7) float32
-        labels (only with labels=True): stack_labels' dict of privileged labels (the section at the end)"""
+        labels (only with labels=True): stack_labels' dict of privileged labels (the section at the end)
+        extra (only with extra, a function of the env returning a dict of tensors): those per step, stacked (T, ...)
+              (a backend's own record of a step, e.g. libero_env's robomimic_record for LIBERO's files)"""
     obs, _ = env.reset(seed=seed)
-    rgb, proprio, state, actions, lab = [], [], [], [], []
+    rgb, proprio, state, actions, lab, more = [], [], [], [], [], []
     groups = env.label_groups() if labels else None
     while True:
         a = env.expert_action()
@@ -1230,6 +1232,8 @@ def record_episode(env: Env, seed: int, labels: bool = False) -> dict:
         proprio.append(obs["proprio"])
         state.append(env.state())
         actions.append(a)
+        if extra is not None:
+            more.append(extra(env))
         if labels:
             lab.append((frame_labels(env.model, env.data, env.renderer, env.cameras, groups),
                         pose_labels(env.model, env.data, env.cameras)))
@@ -1240,6 +1244,8 @@ def record_episode(env: Env, seed: int, labels: bool = False) -> dict:
           "seed": seed, "success": bool(info["success"]), "cameras": list(env.cameras), "image_size": env.image_size,
           "rgb": rgb, "proprio": torch.stack(proprio), "state": torch.stack(state), "actions": torch.stack(actions),
           "objects": list(env.task.objects)}
+    if extra is not None:
+        ep["extra"] = {k: torch.stack([m[k] for m in more]) for k in more[0]}
     if labels:
         ep["labels"] = stack_labels([{**f, **p} for f, p in lab], env.model, env.cameras, groups)
     return ep

@@ -5,10 +5,12 @@ the Perception Composer turns RGB + language into the Structured Scene Interface
 depth.py), a layout map from language-grounded boxes (LGOL, layout.py) and predicted point tracks (ICMP,
 motion.py) — and the Diffusion Action Planner (planner.py) maps SSI + RGB + proprio to an action chunk, rolled out
 in the MuJoCo tabletop of sim.py or on the real LIBERO benchmark (libero_env.py, optional; its suites run the
-variants that read no SSI: dp, state, replay). This is the only module that imports the others.
+variants that read no SSI: dp, state, replay; dp also on LIBERO's HDF5 demonstration files, read and written as
+they are: read_hdf5, write_hdf5). This is the only module that imports the others.
 
 Sub-commands (``python ssi.py <cmd> --help`` for every flag):
     collect   record scripted-expert demonstrations          python ssi.py collect --suite spatial --episodes 50
+              (--format hdf5 on a LIBERO suite: LIBERO's files; train --hdf5 DIR trains on them, or on LIBERO's own)
     train     the main job: collect, depth, layout, motion, planner   python ssi.py train
     eval      roll a trained run out on unseen seeds          python ssi.py eval --run runs/spatial-ssi-0
     protocol  the paper's protocol: variants × seeds, train + eval, results/*.json
@@ -727,7 +729,7 @@ def build_ssi_cache(composer: PerceptionComposer | OracleComposer | None, files:
     parts = {k: [] for k in keys}
     lengths = []
     for path, task in tqdm(files, desc="SSI cache", unit="ep"):
-        ep = load_file(path, "episode")
+        ep = load_episode(path, suite, task)
         if pcfg.state_dim:
             if "state" not in ep:
                 raise ValueError(f"episode {path} has no privileged state (recorded by an older sim.py); collect "
@@ -1434,39 +1436,63 @@ def task_indices(suite: str, tasks: int | None) -> list[int]:
     return list(range(tasks or n))
 
 
+FORMATS = ("pt", "hdf5")
+
+
 def collect(suite: str, robot: str, tasks: list[int], episodes: int, out: str, labels: bool = False,
-            seed: int = 0, image_size: int = 128) -> tuple[int, int]:
-    """Records `episodes` expert rollouts per task into `out`, one file per successful one; returns (kept, tried).
+            seed: int = 0, image_size: int = 128, fmt: str = "pt") -> tuple[int, int]:
+    """Records `episodes` expert rollouts per task into `out` and keeps the successful ones; returns (kept, tried).
+    fmt "pt": one episode file each; "hdf5" (LIBERO suites): one LIBERO demonstration file per task (write_hdf5).
     On a LIBERO suite they start from fresh seeded placements (its evaluations from LIBERO's fixed initial states).
 
-    Files already there are kept (an interrupted collection resumes), and count as kept.
+    Files already there are kept (an interrupted collection resumes, an HDF5 one task by task), and count as kept.
     """
     from tqdm import tqdm
     if labels and on_libero(suite):
         raise ValueError(f"--labels: {suite} records no privileged labels yet (depth, boxes and tracks would come "
                          f"from LIBERO's renderer); collect without --labels")
+    if fmt == "hdf5" and not on_libero(suite):
+        raise ValueError(f"--format hdf5 writes LIBERO's demonstration files; valid suites: "
+                         f"{', '.join(s for s in suite_names() if on_libero(s))} (or --format pt)")
     os.makedirs(out, exist_ok=True)
     kept = tried = 0
     bar = tqdm(total=len(tasks) * episodes, desc=f"collect {suite}/{robot}", unit="ep")
-    for k in tasks:
-        name = suite_tasks(suite)[k].name
+
+    def successes(k: int, name: str):
+        """(its .pt file's path, episode) of each successful episode of task k; one whose .pt file exists is
+        counted, not recorded again."""
+        nonlocal kept, tried
         env = None
         for i in range(episodes):
             s = demo_seed(k, i, seed)
             path = os.path.join(out, f"{name}-{s}.pt")
             tried += 1
-            if os.path.exists(path):
+            if fmt == "pt" and os.path.exists(path):
                 kept += 1
             else:
                 env = env or env_module(suite).make_env(suite, k, robot=robot, image_size=image_size, seed=s)
-                ep = sim.record_episode(env, s, labels=labels)
+                ep = sim.record_episode(env, s, labels=labels,
+                                        extra=type(env).robomimic_record if fmt == "hdf5" else None)
                 if ep["success"]:
-                    atomic_save(ep, path)
                     kept += 1
+                    if fmt == "hdf5":   # a fresh placement rebuilds the scene: each demonstration has its own
+                        ep["model_file"] = env.model_xml()
+                    yield path, ep
             bar.update(1)
             bar.set_postfix(kept=f"{kept}/{tried}")
         if env is not None:
             env.close()
+
+    for k in tasks:
+        task = suite_tasks(suite)[k]
+        if fmt == "pt":
+            for path, ep in successes(k, task.name):
+                atomic_save(ep, path)
+        elif os.path.exists(hdf5_path(out, task)):
+            kept, tried = kept + min(episodes, len(hdf5_demos(hdf5_path(out, task)))), tried + episodes
+            bar.update(episodes)
+        else:
+            write_hdf5(hdf5_path(out, task), (ep for _, ep in successes(k, task.name)), task)
     bar.close()
     return kept, tried
 
@@ -1494,11 +1520,162 @@ def load_labelled(path: str) -> dict:
     return ep
 
 
+def demo_ref(ref: str) -> tuple[str, str | None]:
+    """A demonstration's entry in demo_files' or hdf5_files' list -> (its file, its name in an HDF5 file or None)."""
+    if ".hdf5#" in ref:
+        path, _, demo = ref.rpartition("#")
+        return path, demo
+    return ref, None
+
+
+def load_episode(ref: str, suite: str, task: int) -> dict:
+    """A demonstration by its entry: an episode file, or one demonstration of a LIBERO file ("<file>.hdf5#<demo>")."""
+    path, demo = demo_ref(ref)
+    return read_hdf5(path, suite_tasks(suite)[task], suite, [demo])[0] if demo else load_file(path, "episode")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# LIBERO's demonstration files (robomimic's HDF5 layout), read and written as they are: no conversion step. What
+# comes from LIBERO (its scripts/create_dataset.py, which made the released datasets): one file per task,
+# <LIBERO's task name>_demo.hdf5, in a folder per suite; group "data" with the attributes env_name, problem_info
+# (JSON: problem_name, domain_name, language_instruction), macros_image_convention, bddl_file_name,
+# bddl_file_content, env_args (JSON: type 1, env_name, problem_name, bddl_file, env_kwargs), num_demos and total
+# (steps); per demonstration "data/demo_<i>" the datasets actions (T, 7), states (T, 1 + nq + nv: robosuite's
+# flattened MuJoCo state), rewards and dones (uint8, 1 at the last step), obs/agentview_rgb and
+# obs/eye_in_hand_rgb (T, H, W, 3) uint8, upside down under robosuite's default "opengl" image convention (rows
+# flipped; "opencv" stores them upright), the robot's obs (libero_env.robomimic_proprio), and the attributes
+# num_samples, model_file (the scene's MJCF) and init_state (states[0]). The released files record each
+# observation after its step's action; ours before it, as sim.record_episode pairs them.
+
+def _h5py():
+    try:
+        import h5py
+    except ImportError:
+        raise ValueError("LIBERO's HDF5 demonstration files need h5py: pip install h5py") from None
+    return h5py
+
+
+def hdf5_path(folder: str, task) -> str:
+    return os.path.join(folder, f"{task.libero_name}_demo.hdf5")
+
+
+def _open_hdf5(path: str):
+    try:
+        return _h5py().File(path, "r")
+    except OSError as e:
+        raise ValueError(f"{path} cannot be read as an HDF5 file ({str(e).splitlines()[0][:120]})") from None
+
+
+def hdf5_demos(path: str) -> list[str]:
+    """The demonstrations of a LIBERO file, in order (demo_0, demo_1, ..., demo_10)."""
+    with _open_hdf5(path) as f:
+        if "data" not in f:
+            raise ValueError(f"{path} has no group 'data': not a LIBERO demonstration file")
+        return sorted(f["data"], key=lambda k: (len(k), k))
+
+
+def read_hdf5(path: str, task, suite: str, demos: list[str] | None = None) -> list[dict]:
+    """Demonstrations of `task` (a libero_env.LiberoTask) from its LIBERO file (default: all) as episode dicts of
+    sim.record_episode's form: frames upright (PNG bytes), the proprio from the robot's obs, the actions as stored.
+    The instruction is the task's (the env's at evaluation; the file's is its BDDL wording). An HDF5 file holds no
+    privileged "state" (its MuJoCo states name no objects without LIBERO's model) and no seed; "extra" keeps its
+    MuJoCo states and finger joints, what write_hdf5 writes back beside the rest."""
+    import libero_env
+    names = demos or hdf5_demos(path)
+    out = []
+    with _open_hdf5(path) as f:
+        upside_down = str(f["data"].attrs.get("macros_image_convention", "opengl")) != "opencv"
+        views = list(libero_env.CAMERAS)
+        for name in names:
+            try:
+                g = f["data"][name]
+                obs = {k: torch.from_numpy(g["obs"][k][()]) for k in
+                       ("ee_pos", "ee_ori", "gripper_states", "joint_states", *[f"{v}_rgb" for v in views])}
+                actions, rewards = torch.from_numpy(g["actions"][()]), torch.from_numpy(g["rewards"][()])
+                states = torch.from_numpy(g["states"][()])
+            except KeyError as e:
+                raise ValueError(f"{path}: demonstration {name!r} is not in LIBERO's layout "
+                                 f"({str(e).strip(chr(34))[:120]})") from None
+            rgb = torch.stack([obs[f"{v}_rgb"] for v in views], 1)                      # (T, V, H, W, 3)
+            rgb = rgb.flip(2) if upside_down else rgb
+            out.append({"suite": suite, "task": task.name, "instruction": task.instruction, "robot": "panda",
+                        "success": bool(rewards[-1] > 0), "cameras": views, "image_size": rgb.shape[2],
+                        "objects": list(task.objects), "rgb": [[sim.encode_png(x) for x in t] for t in rgb],
+                        "proprio": libero_env.robomimic_proprio(obs), "actions": actions.float(),
+                        "extra": {"states": states.double(), "gripper_states": obs["gripper_states"].double()}})
+    return out
+
+
+def write_hdf5(path: str, episodes, task) -> int:
+    """Writes LIBERO's demonstration file of `task` (a libero_env.LiberoTask) from episodes recorded with
+    extra=LiberoEnv.robomimic_record (an iterable, written one by one), atomically; returns how many it holds."""
+    import libero_env
+    h5py = _h5py()
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = tmp_name(path, ".hdf5")
+    total = n = size = 0
+    with h5py.File(tmp, "w") as f:
+        data = f.create_group("data")
+        for n, ep in enumerate(episodes, 1):
+            g = data.create_group(f"demo_{n - 1}")
+            T, rgb = len(ep["actions"]), sim.decode_rgb(ep).flip(2)                  # upside down, as LIBERO's
+            for k, v in libero_env.robomimic_obs(ep["proprio"], ep["extra"]["gripper_states"]).items():
+                g.create_dataset(f"obs/{k}", data=v.numpy())
+            for v, cam in enumerate(ep["cameras"]):
+                g.create_dataset(f"obs/{cam}_rgb", data=rgb[:, v].contiguous().numpy(), compression="gzip")
+            end = torch.zeros(T, dtype=torch.uint8)
+            end[-1] = 1
+            g.create_dataset("actions", data=ep["actions"].numpy())
+            g.create_dataset("states", data=ep["extra"]["states"].numpy())
+            g.create_dataset("rewards", data=(end * ep["success"]).numpy())
+            g.create_dataset("dones", data=end.numpy())
+            g.attrs["num_samples"], g.attrs["init_state"] = T, ep["extra"]["states"][0].numpy()
+            if ep.get("model_file"):
+                g.attrs["model_file"] = ep["model_file"]
+            total += T
+            size = ep["image_size"]
+        cameras = [libero_env.CAMERAS[c] for c in libero_env.CFG.cameras]
+        kwargs = {"bddl_file_name": task.bddl, "robots": ["Panda"], "control_freq": 20, "camera_names": cameras,
+                  **({"camera_heights": size, "camera_widths": size} if size else {})}
+        data.attrs["env_name"] = task.problem
+        data.attrs["problem_info"] = json.dumps({"problem_name": task.problem, "domain_name": "robosuite",
+                                                 "language_instruction": task.wording})
+        data.attrs["macros_image_convention"] = "opengl"
+        data.attrs["bddl_file_name"] = task.bddl
+        if os.path.exists(task.bddl):
+            with open(task.bddl) as b:
+                data.attrs["bddl_file_content"] = b.read()
+        data.attrs["env_args"] = json.dumps({"type": 1, "env_name": task.problem, "problem_name": task.problem,
+                                             "bddl_file": task.bddl, "env_kwargs": kwargs})
+        data.attrs["num_demos"], data.attrs["total"] = n, total
+    os.replace(tmp, path)
+    return n
+
+
+def hdf5_files(folder: str, suite: str, tasks: list[int], per_task: int) -> list[tuple[str, int]]:
+    """("<file>.hdf5#<demo>", task) of the first per_task demonstrations of each task in its LIBERO file in folder
+    (or in folder/<suite>, as LIBERO's dataset folder keeps them)."""
+    out = []
+    for k in tasks:
+        task = suite_tasks(suite)[k]
+        paths = [hdf5_path(d, task) for d in (folder, os.path.join(folder, suite))]
+        path = next((p for p in paths if os.path.exists(p)), None)
+        if path is None:
+            raise ValueError(f"--hdf5 {folder}: no {os.path.basename(paths[0])} (task {k} of {suite}) there or in "
+                             f"{suite}/; name LIBERO's dataset folder of the suite, or write one: "
+                             f"python ssi.py collect --suite {suite} --format hdf5 --out {folder}")
+        demos = hdf5_demos(path)
+        if len(demos) < per_task:
+            raise ValueError(f"{path} holds {len(demos)} demonstrations, {per_task} needed (--demos {per_task})")
+        out += [(f"{path}#{d}", k) for d in demos[:per_task]]
+    return out
+
+
 def cmd_collect(a) -> int:
     out = a.out or os.path.join("data", f"{a.suite}_{a.robot}")
     kept, tried = collect(a.suite, a.robot, task_indices(a.suite, a.tasks), a.episodes, out, a.labels, a.seed,
-                          a.image_size)
-    size = sum(os.path.getsize(os.path.join(out, f)) for f in os.listdir(out) if f.endswith(".pt"))
+                          a.image_size, a.format)
+    size = sum(os.path.getsize(os.path.join(out, f)) for f in os.listdir(out) if f.endswith((".pt", ".hdf5")))
     print(f"{out}: {size / 2 ** 20:.1f} MiB")
     print(f"expert success: {kept}/{tried}")
     return 0
@@ -1517,7 +1694,7 @@ PERCEPTION_FIELDS = ("suite", "robot", "preset", "perception_demos", "depth_step
 def files_key(files: list[tuple[str, int]]) -> str:
     """The episode files' names and sizes, hashed: re-collected demonstrations get new perception weights and SSI
     caches instead of silently reusing those made from the old ones."""
-    names = [(os.path.basename(p), os.path.getsize(p)) for p, _ in files]
+    names = [(os.path.basename(p), os.path.getsize(demo_ref(p)[0])) for p, _ in files]
     return hashlib.sha1(json.dumps(names).encode()).hexdigest()[:10]
 
 
@@ -1604,6 +1781,11 @@ def train_config(a) -> tuple[TrainConfig, dict]:
     return tc, cfgs
 
 
+# What the variants that read no SSI need beyond RGB, proprio and actions, and LIBERO's HDF5 files lack: its MuJoCo
+# states give no object poses without LIBERO's model, and its demonstrations start from no seeded placement.
+HDF5_LACKS = {"state": "privileged object state", "replay": "seed (its placement)"}
+
+
 def cmd_train(a) -> int:
     import shutil
     run = a.out or os.path.join("runs", f"{a.suite}-{a.variant}-{a.seed}")
@@ -1616,17 +1798,26 @@ def cmd_train(a) -> int:
         if os.path.exists(os.path.join(run, "config.json")) and a.stage in ("all", "planner"):
             raise ValueError(f"run folder {run} exists: pass --resume to continue it, or --out for a new run")
         tc, cfgs = train_config(a)
+    if a.hdf5 and not on_libero(tc.suite):
+        raise ValueError(f"--hdf5 reads LIBERO's demonstration files; valid suites: "
+                         f"{', '.join(s for s in suite_names() if on_libero(s))}")
+    if a.hdf5 and tc.variant in HDF5_LACKS:
+        raise ValueError(f"--variant {tc.variant} needs each demonstration's {HDF5_LACKS[tc.variant]}, which LIBERO's "
+                         f"HDF5 files do not hold; valid with --hdf5: dp (or collect the suite and train without it)")
     device = torch.device(a.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda: no CUDA device is available here; valid: cpu")
     rank, world = distributed()
     tasks = task_indices(tc.suite, tc.tasks)
-    data = os.path.join(a.data, f"{tc.suite}_{tc.robot}")
+    data = a.hdf5 or os.path.join(a.data, f"{tc.suite}_{tc.robot}")
+    files = hdf5_files(a.hdf5, tc.suite, tasks, tc.demos) if a.hdf5 else None   # before a run folder is made
     stages = ["collect", "depth", "layout", "motion", "planner"] if a.stage == "all" else [a.stage]
     if a.stage == "all" and not learns_perception(tc):
         stages = ["collect", "planner"]   # dp reads RGB + proprio, state no image, oracle labels: no perception
     if tc.variant == "replay":
         stages = [s for s in stages if s == "collect"] + ["replay"]
+    if a.hdf5:
+        stages = [s for s in stages if s != "collect"]
     t_start = time.time()
     if rank == 0:
         os.makedirs(run, exist_ok=True)
@@ -1655,7 +1846,7 @@ def cmd_train(a) -> int:
     barrier()
     if "planner" in stages:
         pcfg = cfgs["planner"]
-        files = demo_files(data, tc.suite, tasks, tc.demos)
+        files = files or demo_files(data, tc.suite, tasks, tc.demos)
         reads = "oracle" if tc.variant == "oracle" else sampling_of(tc.variant) if reads_ssi(pcfg) else \
             "state" if pcfg.state_dim else "rgb"
         cache_path = os.path.join(perception_dir(tc, tasks, data), f"ssi{CACHE_VERSION}-{reads}"
@@ -2373,6 +2564,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", default=None, help="folder (default data/<suite>_<robot>)")
     q.add_argument("--labels", action="store_true", help="also record privileged labels (depth, boxes, tracks)")
     q.add_argument("--image-size", type=_positive, default=128)
+    q.add_argument("--format", default="pt", choices=FORMATS,
+                   help="pt: one episode file each (default); hdf5: LIBERO's demonstration files (robomimic's "
+                        "layout, one <task>_demo.hdf5 per task; LIBERO suites, needs h5py)")
 
     q = sub.add_parser("train", help="the main job: demonstrations, perception, planner")
     common(q)
@@ -2386,6 +2580,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     q.add_argument("--out", default=None, help="run folder (default runs/<suite>-<variant>-<seed>)")
     q.add_argument("--data", default="data", help="where demonstrations are kept")
+    q.add_argument("--hdf5", default=None, metavar="DIR",
+                   help="train on the LIBERO demonstration files in DIR (LIBERO's released datasets of the suite, or "
+                        "collect --format hdf5) instead of collecting; LIBERO suites, variant dp; needs h5py")
     q.add_argument("--batch", type=_positive, default=None, help="planner batch size (default 64)")
     q.add_argument("--unet", type=_unet, default=None, help="planner U-Net channels per level, e.g. 64-128-256 "
                                                               "(default: the preset's)")

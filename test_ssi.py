@@ -7,6 +7,7 @@ import dataclasses
 import fcntl
 import functools
 import hashlib
+import importlib.util
 import io
 import json
 import math
@@ -1845,6 +1846,100 @@ def test_ssi_libero_suites_are_choices_and_the_ssi_variants_are_refused_there(tm
     assert _one_line_error(r, "LIBERO"), r.stderr      # no labels there, or (without it) no LIBERO
 
 
+def _libero_file(path, task, T=(3, 4), size=8):
+    """A LIBERO demonstration file built the way LIBERO's create_dataset.py writes one, with made-up numbers: the
+    hand turned a half turn about x (the grip site pointing down), frames whose rows are numbered, upside down."""
+    h5py = pytest.importorskip("h5py")
+    g = torch.Generator().manual_seed(0)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["problem_info"] = json.dumps({"language_instruction": task.wording, "problem_name": "p"})
+        data.attrs["env_args"], data.attrs["num_demos"], data.attrs["total"] = json.dumps({"type": 1}), len(T), sum(T)
+        for i, n in enumerate(T):
+            d = data.create_group(f"demo_{i}")
+            rows = torch.arange(size, dtype=torch.uint8).view(1, size, 1, 1).expand(n, size, size, 3)
+            d["obs/agentview_rgb"] = rows.flip(1).contiguous().numpy()                 # upside down
+            d["obs/eye_in_hand_rgb"] = (rows + 100).flip(1).contiguous().numpy()
+            d["obs/ee_pos"] = torch.rand(n, 3, generator=g, dtype=torch.float64).numpy()
+            d["obs/ee_ori"] = torch.tensor([[math.pi, 0.0, 0.0]] * n, dtype=torch.float64).numpy()
+            d["obs/gripper_states"] = torch.tensor([[0.03, -0.01]] * n, dtype=torch.float64).numpy()
+            d["obs/joint_states"] = torch.rand(n, 7, generator=g, dtype=torch.float64).numpy()
+            d["actions"] = (torch.rand(n, 7, generator=g, dtype=torch.float64) * 2 - 1).numpy()
+            d["states"] = torch.rand(n, 12, generator=g, dtype=torch.float64).numpy()
+            d["rewards"] = d["dones"] = torch.tensor([0] * (n - 1) + [1], dtype=torch.uint8).numpy()
+            d.attrs["num_samples"] = n
+
+
+def test_ssi_hdf5_reads_libero_files_and_writes_them_back(tmp_path):
+    """LIBERO's HDF5 demonstrations (made-up ones, no LIBERO needed) become sim.record_episode's episode dicts:
+    frames upright, the 17-number proprio (the grip site's rotation from the hand's axis-angle, the finger gap),
+    actions as stored; write_hdf5 writes them back in LIBERO's layout and reading that gives the same episodes."""
+    h5py = pytest.importorskip("h5py")
+    task = libero_env.LiberoTask("pick_bowl", "pick up the black bowl and place it on the plate",
+                                 ["black bowl", "plate"], [["on", "bowl_1", "plate_1"]], 0, "pick_up_the_bowl",
+                                 str(tmp_path / "task.bddl"), "Pick the akita black bowl", "libero_p")
+    (tmp_path / "task.bddl").write_text("(define (problem libero_p))")
+    path = str(tmp_path / "official" / "pick_up_the_bowl_demo.hdf5")
+    os.makedirs(os.path.dirname(path))
+    _libero_file(path, task)
+    assert ssi.hdf5_demos(path) == ["demo_0", "demo_1"]
+    eps = ssi.read_hdf5(path, task, "libero_spatial")
+    with h5py.File(path) as f:
+        raw = {k: torch.from_numpy(f["data/demo_1"][k][()]) for k in ("actions", "obs/ee_pos", "obs/joint_states")}
+    ep = eps[1]
+    assert [len(e["actions"]) for e in eps] == [3, 4] and ep["success"] and ep["instruction"] == task.instruction
+    assert ep["cameras"] == ["agentview", "eye_in_hand"] and ep["image_size"] == 8 and ep["task"] == "pick_bowl"
+    rgb = sim.decode_rgb(ep)
+    assert rgb.shape == (4, 2, 8, 8, 3) and rgb[0, 0, :, 0, 0].tolist() == list(range(8))    # upright: row 0 on top
+    assert rgb[0, 1, :, 0, 0].tolist() == list(range(100, 108))
+    assert torch.equal(ep["actions"], raw["actions"].float()) and ep["proprio"].shape == (4, libero_env.PROPRIO_DIM)
+    assert torch.allclose(ep["proprio"][:, :3], raw["obs/ee_pos"].float())
+    down = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])              # the grip site, down
+    assert torch.allclose(ep["proprio"][:, 3:9], torch.cat([down[:, 0], down[:, 1]]).expand(4, 6), atol=1e-6)
+    assert torch.allclose(ep["proprio"][:, 9], torch.tensor(0.04)) and "state" not in ep and "seed" not in ep
+    assert torch.allclose(ep["proprio"][:, 10:], raw["obs/joint_states"].float())
+    # write -> read: the same episodes, in LIBERO's layout (frames upside down again, LIBERO's attributes)
+    out = str(tmp_path / "ours" / "pick_up_the_bowl_demo.hdf5")
+    assert ssi.write_hdf5(out, iter(eps), task) == 2 and not [f for f in os.listdir(tmp_path / "ours") if "tmp" in f]
+    back = ssi.read_hdf5(out, task, "libero_spatial")
+    for a, b in zip(eps, back):
+        assert torch.equal(sim.decode_rgb(a), sim.decode_rgb(b)) and torch.equal(a["actions"], b["actions"])
+        assert torch.allclose(a["proprio"], b["proprio"], atol=1e-6)
+        assert torch.equal(a["extra"]["states"], b["extra"]["states"])
+        assert {k: v for k, v in a.items() if k not in ("rgb", "proprio", "actions", "extra")} == \
+            {k: v for k, v in b.items() if k not in ("rgb", "proprio", "actions", "extra")}
+    with h5py.File(out) as f, h5py.File(path) as g:
+        data = f["data"]
+        assert json.loads(data.attrs["problem_info"])["language_instruction"] == task.wording
+        assert data.attrs["num_demos"] == 2 and data.attrs["total"] == 7 and data.attrs["bddl_file_content"]
+        assert json.loads(data.attrs["env_args"])["env_kwargs"]["camera_heights"] == 8
+        assert data["demo_1"].attrs["num_samples"] == 4 and data["demo_1/dones"][()].tolist() == [0, 0, 0, 1]
+        for k in ("obs/agentview_rgb", "obs/eye_in_hand_rgb", "obs/gripper_states", "states"):
+            assert torch.equal(torch.from_numpy(data["demo_1"][k][()]), torch.from_numpy(g["data/demo_1"][k][()]))
+        assert torch.allclose(torch.from_numpy(data["demo_1/obs/ee_ori"][()]),
+                              torch.from_numpy(g["data/demo_1/obs/ee_ori"][()]), atol=1e-6)
+        assert torch.equal(torch.from_numpy(data["demo_1"].attrs["init_state"]), back[1]["extra"]["states"][0])
+    assert ssi.demo_ref(f"{out}#demo_1") == (out, "demo_1") and ssi.demo_ref("x.pt") == ("x.pt", None)
+
+
+def test_ssi_hdf5_bad_input_is_one_line(tmp_path, monkeypatch, capsys):
+    for argv, needles in ((["collect", "--suite", "spatial", "--format", "hdf5"], ("--format hdf5", "libero_spatial")),
+                          (["train", "--suite", "libero_spatial", "--variant", "state", "--hdf5", "d"],
+                           ("--variant state", "privileged object state", "valid with --hdf5: dp")),
+                          (["train", "--suite", "goal", "--variant", "dp", "--hdf5", "d"],
+                           ("--hdf5", "libero_spatial"))):
+        assert ssi.main(argv + ["--out", str(tmp_path / "out")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and all(n in err[0] for n in needles), err
+    (tmp_path / "bad.hdf5").write_bytes(b"not hdf5")
+    if importlib.util.find_spec("h5py"):
+        with pytest.raises(ValueError, match="bad.hdf5 cannot be read as an HDF5 file"):
+            ssi.hdf5_demos(str(tmp_path / "bad.hdf5"))
+    monkeypatch.setitem(sys.modules, "h5py", None)                                      # h5py not installed
+    with pytest.raises(ValueError, match="need h5py: pip install h5py"):
+        ssi.hdf5_demos(str(tmp_path / "bad.hdf5"))
+
+
 def test_ssi_eval_on_another_suite_than_a_perturbation_of_the_runs_is_refused(tmp_path):
     for variant in ("dp", "replay"):
         tc = ssi.TrainConfig(suite="spatial", variant=variant)
@@ -2538,3 +2633,31 @@ def test_libero_env_rollout_executes_position_targets_as_targets():
     finally:
         env.close()
 
+
+def test_libero_env_hdf5_matches_robosuites_obs_and_trains(tmp_path):
+    """A short LIBERO episode written as LIBERO's HDF5 file: the proprio from robosuite's own obs (robot0_eef_quat as
+    create_dataset.py turns it into ee_ori) is the env's, the file reads back as the episode, and train --hdf5 runs."""
+    pytest.importorskip("libero")
+    pytest.importorskip("h5py")
+    import robosuite.utils.transform_utils as T
+    env = libero_env.make_env("libero_spatial", 0, image_size=32, max_steps=4)
+    try:
+        ep = sim.record_episode(env, 0, extra=type(env).robomimic_record)
+        ep["model_file"] = env.model_xml()
+        raw = env._raw._get_observations(force_update=True)
+        o = {k: torch.from_numpy(v)[None] for k, v in raw.items()}
+        ee_ori = torch.from_numpy(T.quat2axisangle(raw["robot0_eef_quat"]))[None]     # as create_dataset.py
+        libero = libero_env.robomimic_proprio({"ee_pos": o["robot0_eef_pos"], "joint_states": o["robot0_joint_pos"],
+                                               "ee_ori": ee_ori, "gripper_states": o["robot0_gripper_qpos"]})
+        assert torch.allclose(libero[0], env.proprio(), atol=1e-5), (libero, env.proprio())
+    finally:
+        env.close()
+    folder = str(tmp_path / "hdf5")
+    path = ssi.hdf5_path(folder, env.task)
+    assert path.endswith(f"/{env.task.libero_name}_demo.hdf5") and ssi.write_hdf5(path, [ep, ep], env.task) == 2
+    back = ssi.read_hdf5(path, env.task, "libero_spatial")[1]
+    assert torch.equal(sim.decode_rgb(back), sim.decode_rgb(ep)) and torch.equal(back["actions"], ep["actions"])
+    assert torch.allclose(back["proprio"], ep["proprio"], atol=1e-6) and back["instruction"] == ep["instruction"]
+    r = _cli(["train", "--suite", "libero_spatial", "--tasks", "1", "--demos", "2", "--variant", "dp", "--steps", "2",
+              "--hdf5", folder, "--out", "runs/dp"], tmp_path, threads=1)
+    assert r.returncode == 0 and not os.path.exists(tmp_path / "data"), r.stderr[-3000:]
