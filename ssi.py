@@ -18,6 +18,7 @@ Sub-commands (``python ssi.py <cmd> --help`` for every flag):
     compare   two planners on the same initial states        python ssi.py compare runs/a runs/b
     bench     speed of every module and one chunk end to end  python ssi.py bench
     tracks    Lucas–Kanade point tracks for any video         python ssi.py tracks --video clip.mp4 --out t.pt
+    show      each embodiment's frame with a run's SSI drawn  python ssi.py show --run R --out embodiments.png
 
 Library use:
     tokens, mask = text_features(["pick up the red cube and place it on the plate"])   # (1, L, 64), (1, L)
@@ -2535,8 +2536,48 @@ def cmd_tracks(a) -> int:
     return 0
 
 
+# `show`: one frame of each embodiment's expert episode with the SSI a run's perception composes from it drawn over
+# it (layout tint, boxes, tracks, depth inset), side by side: what "other arms" and "a hand" are to the perception
+# modules (the paper's §IV-C), and how well a perception trained on some embodiments reads the others.
+
+def cmd_show(a) -> int:
+    import cv2
+    tc, cfgs = load_config(a.run)
+    if on_libero(tc.suite) or not learns_perception(tc):
+        raise ValueError(f"--run {a.run}: a {tc.variant} run on {tc.suite} has no perception modules to show; "
+                         f"valid: a run of a variant that reads the learned SSI on a home suite")
+    if a.task >= len(sim.SUITES[tc.suite]):
+        raise ValueError(f"--task {a.task}: {tc.suite} has tasks 0-{len(sim.SUITES[tc.suite]) - 1}")
+    # a run that trained its planner holds its modules; one trained by --stage only, its perception folder
+    src = a.run if os.path.exists(os.path.join(a.run, "motion.pt")) else \
+        perception_dir(tc, task_indices(tc.suite, tc.tasks), a.data)
+    composer = load_perception(src, cfgs, tc, sampling_of(tc.variant), torch.device("cpu"))
+    tiles = []
+    for robot in a.robots:
+        env = sim.make_env(tc.suite, a.task, robot=robot)
+        obs, _ = env.reset(seed=eval_seed(a.task, 0))       # an unseen layout, the same for every embodiment
+        for _ in range(a.step):
+            obs, _, terminated, truncated, _ = env.step(env.expert_action())
+            if terminated or truncated:
+                break
+        _, ssi = perceive(composer, [obs], task_phrases(tc.suite, a.task), cfgs["planner"],
+                          [torch.Generator().manual_seed(0)], "cpu", tc.text_backend)
+        tile = draw_ssi(obs["rgb"][0], {k: v[0, 0] for k, v in ssi.items()}).numpy().copy()
+        cv2.putText(tile, robot, (4, tile.shape[0] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
+                    cv2.LINE_AA)
+        tiles.append(torch.from_numpy(tile))
+        env.close()
+    img = torch.cat(tiles, 1)
+    os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
+    tmp = tmp_name(a.out, ".png")                   # cv2 picks the format from the extension
+    cv2.imwrite(tmp, cv2.cvtColor(img.numpy(), cv2.COLOR_RGB2BGR))
+    os.replace(tmp, a.out)
+    print(f"{a.out}: {', '.join(a.robots)} on {tc.suite} task {a.task}, step {a.step}, perception of {src}")
+    return 0
+
+
 COMMANDS = {"collect": cmd_collect, "train": cmd_train, "eval": cmd_eval, "protocol": cmd_protocol,
-            "table": cmd_table, "compare": cmd_compare, "bench": cmd_bench, "tracks": cmd_tracks}
+            "table": cmd_table, "compare": cmd_compare, "bench": cmd_bench, "tracks": cmd_tracks, "show": cmd_show}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -2746,6 +2787,14 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("tracks", help="Lucas–Kanade point tracks for any video")
     q.add_argument("--video", required=True)
     q.add_argument("--out", required=True)
+
+    q = sub.add_parser("show", help="a frame of each embodiment with the SSI a run's perception draws on it")
+    q.add_argument("--run", required=True, help="a run that reads the learned SSI (or one trained by --stage only)")
+    q.add_argument("--robots", nargs="+", default=list(sim.ROBOTS), choices=list(sim.ROBOTS))
+    q.add_argument("--task", type=_nonneg, default=0)
+    q.add_argument("--step", type=_nonneg, default=40, help="expert steps into the episode (default 40)")
+    q.add_argument("--data", default="data", help="where demonstrations are kept (finds a --stage run's modules)")
+    q.add_argument("--out", required=True, metavar="PNG")
     return p
 
 

@@ -2055,6 +2055,17 @@ def test_ssi_end_to_end_train_and_eval(_ssi_tiny_run):
     assert r.returncode == 2 and len(lines) == 1 and "--action-steps" in lines[0] and "16" in lines[0]
 
 
+def test_ssi_show_draws_each_embodiments_frame_with_the_runs_ssi(_ssi_tiny_run):
+    import cv2
+    r = _cli(["show", "--run", "runs/tiny", "--robots", "panda", "hand", "--step", "3", "--out", "emb.png"],
+             _ssi_tiny_run)
+    assert r.returncode == 0 and "panda, hand on goal task 0" in r.stdout, r.stderr[-3000:]
+    img = torch.from_numpy(cv2.imread(str(_ssi_tiny_run / "emb.png"))).float()
+    assert img.shape == (256, 512, 3)                 # two 128² frames drawn at twice their size, side by side
+    assert (img[:, :256] - img[:, 256:]).abs().mean() > 1   # the arm and the hand differ
+    r = _cli(["show", "--run", "runs/tiny", "--task", "10", "--out", "x.png"], _ssi_tiny_run)
+    assert _one_line_error(r, "--task 10", "0-9") and not (_ssi_tiny_run / "x.png").exists()
+
 
 def test_ssi_eval_outcomes_do_not_depend_on_the_batch(_ssi_tiny_run):
     """Rollouts stepped in lockstep, one planner call for all of them, end as they do one at a time: each draws
