@@ -19,7 +19,8 @@ Observation: {"rgb": (V, H, W, 3) uint8, upright, views agentview and eye_in_han
 "proprio": (PROPRIO_DIM,) float32, "instruction": str}, an `Observation` dict that renders its frames when "rgb" is
 first read, of the state it was made in, so steps whose frames nobody reads render nothing. Frames come from a
 mujoco.Renderer on robosuite's model (upright as MuJoCo renders them; LIBERO's own camera observations are upside
-down), with shadows, reflections and multisampling off (LiberoConfig) to halve the cost of its 726k-vertex scenes.
+down), with shadows, reflections and multisampling off (LiberoConfig) to halve the cost of its 726k-vertex scenes,
+and only the visual geoms shown (env.scene_option hides robosuite's collision geoms, as LIBERO's frames do).
 Proprio, as in sim.py: tool (grip site) position (3), its rotation matrix columns 0-1 (6), gripper opening in metres
 (1), the 7 arm joint positions (7) -> PROPRIO_DIM = 17.
 Privileged state (env.state()): per movable object in LIBERO's object order its body position (3) and rotation
@@ -44,6 +45,10 @@ Public API
     env.state() -> (STATE_DIM,) float32;  env.object_positions() -> name -> xyz (3,) float64;  env.close()
     env.suite, env.task, env.robot, env.cameras, env.image_size, env.max_steps, env.n_init_states
     env.robomimic_record() -> {"states", "gripper_states"};  env.model_xml() -> str (the scene's MJCF)
+    privileged labels (sim.record_episode(env, seed, labels=True) renders them with sim.py's label functions):
+        env.model / env.data / env.renderer;  env.label_cameras (robosuite's names of the views: agentview,
+        robot0_eye_in_hand);  env.scene_option (the frames' geom groups);  env.label_groups() -> [(phrase, geom ids)]
+        for every movable object and fixture and the gripper
     robomimic_proprio(obs) -> (T, 17);  robomimic_obs(proprio, gripper_states) -> LIBERO's obs of the robot
     expert_stats(suite, tasks=None, episodes=5, init_states=False) -> task name -> {success, mean_steps, max_steps}
     command line: python libero_env.py libero_object --episodes 5 [--tasks 0 3] [--init-states]
@@ -399,6 +404,10 @@ class LiberoEnv:
         m, cfg = self.model, self.cfg
         if self.renderer is not None:
             self.renderer.close()
+        # robosuite keeps its collision geoms in group 0 and its visual geoms in group 1; LIBERO's own frames show
+        # the visual ones only (without this the arm renders as coloured hulls and every object twice)
+        self.scene_option = mujoco.MjvOption()
+        self.scene_option.geomgroup[0] = 0
         if self.cameras:
             m.vis.quality.offsamples = cfg.offsamples
             m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), self.image_size)
@@ -516,9 +525,31 @@ class LiberoEnv:
         mujoco.mj_camlight(m, v)
         rgb = torch.empty((len(self.cameras), self.image_size, self.image_size, 3), dtype=torch.uint8)
         for i, cam in enumerate(self.cameras):
-            self.renderer.update_scene(v, camera=CAMERAS[cam])
+            self.renderer.update_scene(v, camera=CAMERAS[cam], scene_option=self.scene_option)
             self.renderer.render(out=rgb[i].numpy())
         return rgb
+
+    @property
+    def label_cameras(self) -> list:
+        """The views' cameras as robosuite's model names them (what privileged labels are rendered and posed by)."""
+        return [CAMERAS[c] for c in self.cameras]
+
+    def label_groups(self) -> list:
+        """[(phrase, geom ids)] for every movable object and fixture of the scene, and the gripper. An object gets
+        the instruction's phrase of it, as LiberoTask.objects words it ("akita_black_bowl_2" -> "black bowl", the
+        distractor twin, as sim.py's two red cubes; "ramekin"), and its LIBERO category where the instruction names
+        it by no word or only by part of a task object's phrase ("white_bowl_1" -> "white bowl", not "bowl" of the
+        task's "black bowl")."""
+        raw = self._raw
+        task_words = {w for o in self.task.objects for w in o.split()}
+        groups = []
+        for name in list(raw.objects_dict) + list(raw.fixtures_dict):
+            phrase = _phrase(name, self.task.instruction, list(raw.obj_body_id))
+            if phrase not in self.task.objects and task_words & set(phrase.split()):
+                phrase = re.sub(r"_\d+$", "", name).replace("_", " ")
+            body = raw.obj_body_id[name]
+            groups.append((phrase, [g for g, b in enumerate(self._geom_body) if self._under(b, body)]))
+        return groups + [("gripper", [g for g, b in enumerate(self._geom_body) if b in self._gripper_bodies])]
 
     def _tool(self) -> tuple:
         d = self.data
@@ -567,21 +598,22 @@ class LiberoEnv:
         b = self._raw.obj_body_id[name]
         return (torch.from_numpy(self.data.xpos[b]).clone(), torch.from_numpy(self.data.xmat[b]).clone().view(3, 3))
 
+    def _under(self, b: int, root: int) -> bool:
+        """Body b is root or one of its descendants."""
+        while b not in (0, root):
+            b = self._parent[b]
+        return b == root
+
     def _box(self, name: str) -> tuple:
         """The object's collision geoms' bounding box in its body frame: (lo (3,), hi (3,)), measured once."""
         if name not in self._boxes:
             m, d = self.model, self.data
             root = self._raw.obj_body_id[name]
-
-            def under(b):
-                while b not in (0, root):
-                    b = self._parent[b]
-                return b == root
             p, R = self._pose(name)
             signs = torch.tensor([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=torch.float64)
             pts = []
             for g in range(m.ngeom):
-                if (m.geom_contype[g] or m.geom_conaffinity[g]) and under(self._geom_body[g]):
+                if (m.geom_contype[g] or m.geom_conaffinity[g]) and self._under(self._geom_body[g], root):
                     aabb = torch.from_numpy(m.geom_aabb[g]).double()
                     corners = aabb[:3] + signs * aabb[3:]
                     gp = torch.from_numpy(d.geom_xpos[g]).double()

@@ -41,6 +41,7 @@ Public API
     env.expert_action() -> (7,) float32;  env.success() -> bool;  env.proprio() -> (17,) float32
     env.object_positions() -> scene object key -> world xyz (3,) float64
     env.model / env.data / env.renderer (None without rendering) / env.cameras;  env.label_groups() -> [(phrase, ids)]
+    env.label_cameras (the views' camera names in the model) / env.scene_option: what record_episode's labels render
     env.replan_expert(seed=0): the expert restarted from the current state;  env.expert_tracks(labels, query_xy
         (V, N, 2), horizon=16) -> (V, horizon, N, 2) px, query points carried over the expert's next steps
     record_episode(env, seed, labels=False) -> episode dict (keys: its docstring);  decode_rgb(ep) -> (T,V,H,W,3) uint8
@@ -667,6 +668,9 @@ class Env:
         self.data = mujoco.MjData(self.model)
         self._scratch = mujoco.MjData(self.model)   # IK evaluates candidate joint targets here
         self.cameras = list(cameras) if render else []
+        # what the labels of a step render (record_episode): the views' cameras as the model names them, and the
+        # renderer's geom groups (None: its default); libero_env's envs name both otherwise
+        self.label_cameras, self.scene_option = self.cameras, None
         self.renderer = mujoco.Renderer(self.model, image_size, image_size) if render else None
         m = self.model
         self._n = len(self.arm.links)
@@ -1235,8 +1239,9 @@ def record_episode(env: Env, seed: int, labels: bool = False, extra=None) -> dic
         if extra is not None:
             more.append(extra(env))
         if labels:
-            lab.append((frame_labels(env.model, env.data, env.renderer, env.cameras, groups),
-                        pose_labels(env.model, env.data, env.cameras)))
+            lab.append((frame_labels(env.model, env.data, env.renderer, env.label_cameras, groups,
+                                     scene_option=env.scene_option),
+                        pose_labels(env.model, env.data, env.label_cameras)))
         obs, _, terminated, truncated, info = env.step(a)
         if terminated or truncated:
             break
@@ -1247,7 +1252,7 @@ def record_episode(env: Env, seed: int, labels: bool = False, extra=None) -> dic
     if extra is not None:
         ep["extra"] = {k: torch.stack([m[k] for m in more]) for k in more[0]}
     if labels:
-        ep["labels"] = stack_labels([{**f, **p} for f, p in lab], env.model, env.cameras, groups)
+        ep["labels"] = stack_labels([{**f, **p} for f, p in lab], env.model, env.label_cameras, groups)
     return ep
 
 
@@ -1488,11 +1493,13 @@ def seg_boxes(seg: torch.Tensor, member: torch.Tensor, min_pixels: int = BOX_MIN
     return boxes.float() * valid.unsqueeze(-1), valid
 
 
-def _render_depth_seg(renderer: mujoco.Renderer, data: mujoco.MjData, camera: str):
+def _render_depth_seg(renderer: mujoco.Renderer, data: mujoco.MjData, camera: str,
+                      scene_option: mujoco.MjvOption | None = None):
     """One render pass in MuJoCo's segmentation mode, reading the colour (= segment ids) and depth buffers together:
     half the cost of the two passes that Renderer's depth and segmentation modes make (llvmpipe renders on the CPU).
-    Uses Renderer's private context fields (mujoco pinned to 4.0.1). -> depth (H, W) float32 m, seg (H, W) int64."""
-    renderer.update_scene(data, camera=camera)
+    Uses Renderer's private context fields, the same in the project's mujoco 4.0.1 and LIBERO's 3.x (both set up
+    the reversed-Z depth read below). -> depth (H, W) float32 m, seg (H, W) int64."""
+    renderer.update_scene(data, camera=camera, scene_option=scene_option)
     scene, H, W = renderer.scene, renderer.height, renderer.width
     flags = scene.flags.copy()
     rgb = torch.empty(H, W, 3, dtype=torch.uint8)
@@ -1523,14 +1530,16 @@ def _render_depth_seg(renderer: mujoco.Renderer, data: mujoco.MjData, camera: st
 
 
 def frame_labels(model: mujoco.MjModel, data: mujoco.MjData, renderer: mujoco.Renderer, cameras: list[str],
-                 groups: list[tuple[str, list[int]]], min_pixels: int = BOX_MIN_PIXELS) -> dict:
-    """Depth, segmentation and boxes of the current state for each camera.
+                 groups: list[tuple[str, list[int]]], min_pixels: int = BOX_MIN_PIXELS,
+                 scene_option: mujoco.MjvOption | None = None) -> dict:
+    """Depth, segmentation and boxes of the current state for each camera (the model's camera names), rendered with
+    the geom groups of scene_option (None: the renderer's default), which must be the RGB frames' own.
     groups: K (phrase, geom ids) pairs; a group's box is the union of its geoms' visible pixels.
     -> depth (V, H, W) float32 metric z-depth (m), seg (V, H, W) int64 geom id (-1 background or non-geom),
        boxes (V, K, 4) float32 (x0, y0, x1, y1) pixels, box_valid (V, K) bool (False below min_pixels visible pixels).
     The renderer stays in RGB mode (its next render() is a colour image of whatever update_scene it gets)."""
     _camera_ids(model, cameras)
-    depth, seg = zip(*(_render_depth_seg(renderer, data, cam) for cam in cameras))
+    depth, seg = zip(*(_render_depth_seg(renderer, data, cam, scene_option) for cam in cameras))
     seg = torch.stack(seg)
     boxes, valid = seg_boxes(seg, _group_members(model, groups), min_pixels)
     return {"depth": torch.stack(depth), "seg": seg, "boxes": boxes, "box_valid": valid}

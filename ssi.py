@@ -4,9 +4,10 @@ Implements the whole method of "Learning Structured Scene Interfaces for Vision-
 the Perception Composer turns RGB + language into the Structured Scene Interface (SSI) — depth features (MDE,
 depth.py), a layout map from language-grounded boxes (LGOL, layout.py) and predicted point tracks (ICMP,
 motion.py) — and the Diffusion Action Planner (planner.py) maps SSI + RGB + proprio to an action chunk, rolled out
-in the MuJoCo tabletop of sim.py or on the real LIBERO benchmark (libero_env.py, optional; its suites run the
-variants that read no SSI: dp, state, replay; dp also on LIBERO's HDF5 demonstration files, read and written as
-they are: read_hdf5, write_hdf5). This is the only module that imports the others.
+in the MuJoCo tabletop of sim.py or on the real LIBERO benchmark (libero_env.py, optional; its suites run every
+variant but the oracle, the perception learning from labels of LIBERO's renderer; dp also on LIBERO's HDF5
+demonstration files, read and written as they are: read_hdf5, write_hdf5). This is the only module that imports the
+others.
 
 Sub-commands (``python ssi.py <cmd> --help`` for every flag):
     collect   record scripted-expert demonstrations          python ssi.py collect --suite spatial --episodes 50
@@ -91,6 +92,15 @@ def suite_names() -> list[str]:
 
 def on_libero(suite: str) -> bool:
     return suite not in sim.SUITES
+
+
+def home_suite(suite: str) -> str | None:
+    """The home suite whose perception step budgets serve `suite`: itself, or the one a LIBERO suite stands for
+    (libero_spatial -> spatial, libero_10 -> long; libero_env.ALIASES); None for any other."""
+    if not on_libero(suite):
+        return suite
+    import libero_env
+    return {v: k for k, v in libero_env.ALIASES.items()}.get(suite)
 
 
 def env_module(suite: str):
@@ -231,10 +241,10 @@ class TrainConfig:
     text_backend: str = "hash"
 
     def __post_init__(self):
-        if self.layout_steps is None:   # None on LIBERO, whose suites train no perception yet
-            self.layout_steps = LAYOUT_STEPS.get(self.suite)
+        if self.layout_steps is None:
+            self.layout_steps = LAYOUT_STEPS.get(home_suite(self.suite))
         if self.motion_steps is None:
-            self.motion_steps = MOTION_STEPS.get(self.suite)
+            self.motion_steps = MOTION_STEPS.get(home_suite(self.suite))
 
 
 def preset_planner(preset: str, **overrides) -> planner.PlannerConfig:
@@ -467,7 +477,8 @@ class OracleComposer:
         """The SSI of each env's current state (one task's envs, rendering), env i's points from generators[i]."""
         groups = envs[0].label_groups()
         keep = task_boxes([n for n, _ in groups], envs[0].task.objects)
-        labels = [sim.frame_labels(env.model, env.data, env.renderer, env.cameras, groups) for env in envs]
+        labels = [sim.frame_labels(env.model, env.data, env.renderer, env.label_cameras, groups,
+                                   scene_option=env.scene_option) for env in envs]
         ssi, pts = self._compose(torch.stack([lb["depth"] for lb in labels]),
                                  torch.stack([lb["boxes"] for lb in labels]),
                                  torch.stack([lb["box_valid"] & keep for lb in labels]).float(), generators)
@@ -1458,9 +1469,6 @@ def collect(suite: str, robot: str, tasks: list[int], episodes: int, out: str, l
     Files already there are kept (an interrupted collection resumes, an HDF5 one task by task), and count as kept.
     """
     from tqdm import tqdm
-    if labels and on_libero(suite):
-        raise ValueError(f"--labels: {suite} records no privileged labels yet (depth, boxes and tracks would come "
-                         f"from LIBERO's renderer); collect without --labels")
     if fmt == "hdf5" and not on_libero(suite):
         raise ValueError(f"--format hdf5 writes LIBERO's demonstration files; valid suites: "
                          f"{', '.join(s for s in suite_names() if on_libero(s))} (or --format pt)")
@@ -1820,10 +1828,10 @@ def train_config(a) -> tuple[TrainConfig, dict]:
     if a.state_shift is not None:
         tc.state_shift = a.state_shift
     cfgs = module_configs(tc)
-    if on_libero(tc.suite) and reads_ssi(cfgs["planner"]):
-        works = [v for v in VARIANTS if not reads_ssi(module_configs(TrainConfig(variant=v))["planner"])]
-        raise ValueError(f"--variant {tc.variant} reads the SSI, whose labels on {tc.suite} (depth, boxes, tracks "
-                         f"from LIBERO's renderer) are not recorded yet; valid on LIBERO suites: {', '.join(works)}")
+    if on_libero(tc.suite) and tc.variant == "oracle":
+        raise ValueError(f"--variant oracle reads exact tracks of the scripted expert's next steps from any state "
+                         f"(env.expert_tracks), which libero_env does not offer; valid on LIBERO suites: "
+                         f"{', '.join(v for v in VARIANTS if v != 'oracle')}")
     chosen = {k: v for k, v in (("down_dims", a.unet), ("grid", a.grid), ("keypoints", a.keypoints), ("lr", a.lr))
               if v}
     if chosen:
@@ -1876,7 +1884,7 @@ def cmd_train(a) -> int:
             if stage == "collect":
                 for robot, n in episodes_needed(tc).items():
                     kept, tried = collect(tc.suite, robot, tasks, n, robot_data(a.data, tc.suite, robot),
-                                          labels=not on_libero(tc.suite))
+                                          labels=not on_libero(tc.suite) or learns_perception(tc))
                     print(f"expert success{'' if robot == tc.robot else f' ({robot} videos)'}: {kept}/{tried}")
             elif stage in ("depth", "layout", "motion"):
                 run_perception_stage(stage, tc, cfgs, a.data, tasks, device)

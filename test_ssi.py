@@ -1894,18 +1894,22 @@ def _one_line_error(r, *needles):
     return r.returncode == 2 and len(lines) == 1 and all(n in lines[0] for n in needles) and "Traceback" not in r.stderr
 
 
-def test_ssi_libero_suites_are_choices_and_the_ssi_variants_are_refused_there(tmp_path):
+def test_ssi_libero_suites_are_choices_with_home_budgets_and_the_oracle_is_refused_there(tmp_path):
     # the choices come from libero_env's constants: no LIBERO needed to list them
     for cmd in ("collect", "train", "protocol"):
         for suite in libero_env.SUITES:
             assert ssi.build_parser().parse_args([cmd, "--suite", suite]).suite == suite
-    assert ssi.TrainConfig(suite="libero_spatial").layout_steps is None            # trains no perception
+    # each LIBERO suite's perception budgets are those of the home suite it stands for
+    for suite, home in (("libero_spatial", "spatial"), ("libero_object", "object"), ("libero_goal", "goal"),
+                        ("libero_10", "long")):
+        tc = ssi.TrainConfig(suite=suite)
+        assert (tc.layout_steps, tc.motion_steps) == (ssi.LAYOUT_STEPS[home], ssi.MOTION_STEPS[home])
+    assert ssi.learns_perception(ssi.TrainConfig(suite="libero_goal", variant="atm"))
     state = ssi.module_configs(ssi.TrainConfig(suite="libero_10", variant="state"))["planner"]
     assert state.state_dim == libero_env.STATE_DIM != sim.STATE_DIM
-    r = _cli(["train", "--suite", "libero_spatial", "--variant", "ssi"], tmp_path, timeout=120)
-    assert _one_line_error(r, "--variant ssi", "valid on LIBERO suites: dp, state, replay"), r.stderr
-    r = _cli(["collect", "--suite", "libero_object", "--labels"], tmp_path, timeout=120)
-    assert _one_line_error(r, "LIBERO"), r.stderr      # no labels there, or (without it) no LIBERO
+    r = _cli(["train", "--suite", "libero_spatial", "--variant", "oracle"], tmp_path, timeout=120)
+    assert _one_line_error(r, "--variant oracle", "valid on LIBERO suites: ssi, dp, atm"), r.stderr
+    assert "oracle," not in r.stderr and not os.path.exists(tmp_path / "data")
 
 
 def _libero_file(path, task, T=(3, 4), size=8):
@@ -2669,6 +2673,47 @@ def test_libero_env_observation_step_and_expert_episode():
         env.close()
 
 
+def test_libero_env_privileged_labels_of_an_expert_episode():
+    """sim.record_episode's labels on LIBERO's model and renderer: metric depth, the segmentation on the objects,
+    each task object's box around its body's projection in agentview, a group per movable object and fixture, and
+    an exact track of a still point of the table that stays where it is."""
+    pytest.importorskip("libero")
+    env = libero_env.make_env("libero_spatial", 0, image_size=64, max_steps=12)
+    try:
+        groups = env.label_groups()
+        ep = sim.record_episode(env, 0, labels=True)
+        bowl = env._raw.obj_body_id["akita_black_bowl_1"]
+    finally:
+        env.close()
+    lab, T = ep["labels"], len(ep["actions"])
+    assert T == 12 and ep["cameras"] == ["agentview", "eye_in_hand"] and env.label_cameras == ["agentview",
+                                                                                                "robot0_eye_in_hand"]
+    names = lab["box_names"]
+    assert names == [n for n, _ in groups] and names[-1] == "gripper" and len(names) == 5 + 2 + 1
+    assert names.count("black bowl") == 2 and {"plate", "ramekin", "flat stove"} <= set(names)
+    assert lab["boxes"].shape == (T, 2, len(names), 4) and lab["box_valid"][:, 0].all()     # all in agentview
+    depth, seg = sim.decode_depth(ep), sim.decode_seg(ep)
+    assert depth.shape == seg.shape == (T, 2, 64, 64)
+    assert 0.5 < float(depth[:, 0].min()) and float(depth[:, 0].max()) < 6.0                 # agentview: table, wall
+    assert 0.02 < float(depth[:, 1].min()) < 0.3                                             # eye in hand: fingers
+    # the task's first object: its geoms show, and its box holds its body's projection in agentview
+    k = names.index(ep["objects"][0])
+    member = torch.zeros(len(lab["geom_body"]) + 1, dtype=torch.bool)
+    member[torch.tensor(groups[k][1]) + 1] = True
+    assert int(member[seg[0, 0] + 1].sum()) >= 8
+    for t in (0, T - 1):
+        xy, z = sim.project_points(lab["body_xpos"][t, bowl][None], lab["cam_xpos"][t, 0], lab["cam_xmat"][t, 0],
+                                   float(lab["cam_fovy"][0]), 64, 64)
+        x0, y0, x1, y1 = lab["boxes"][t, 0, k].tolist()
+        assert x0 <= float(xy[0, 0]) <= x1 and y0 <= float(xy[0, 1]) <= y1 and 0.5 < float(z[0]) < 3.0
+    # a table pixel near the bottom of agentview: a still body, so its exact track stays put and visible
+    body = lab["geom_body"][seg[0, 0, 60].clamp(min=0)]
+    still = (seg[0, 0, 60] >= 0) & ((lab["body_xpos"][-1] - lab["body_xpos"][0]).norm(dim=-1)[body] < 1e-6)
+    q = torch.tensor([[float(still.nonzero()[0, 0]) + 0.5, 60.5]])
+    tracks, vis = sim.episode_tracks(ep, 0, 0, q, horizon=T)
+    assert vis.all() and (tracks - q).abs().max() < 0.05, tracks
+
+
 def test_libero_env_through_ssi_collect_train_eval(tmp_path):
     """The pipeline on LIBERO through the CLI: scripted demonstrations from seeded placements, a few dp steps, one
     rollout from LIBERO's init state 0 under the 600-step limit, its result named by the LIBERO suite; another
@@ -2691,6 +2736,24 @@ def test_libero_env_through_ssi_collect_train_eval(tmp_path):
     assert 0 < res["control_steps"] <= 600 and os.path.exists(ssi.result_path(res, str(tmp_path / "results")))
     r = cli(["eval", "--run", "runs/dp", "--suite", "libero_object"], timeout=120)
     assert _one_line_error(r, "--suite libero_object", "libero_spatial_lan"), r.stderr[-3000:]
+
+
+def test_libero_env_ssi_variant_trains_and_evaluates_through_the_cli(tmp_path):
+    """The SSI on LIBERO: labelled demonstrations at 64² (one for the planner, two held-out test videos), two steps
+    of each perception module and of the planner, one rollout perceiving LIBERO's frames."""
+    pytest.importorskip("libero")
+    cli = functools.partial(_cli, cwd=tmp_path, threads=1)
+    r = cli(["collect", "--suite", "libero_spatial", "--tasks", "1", "--episodes", "3", "--labels",
+             "--image-size", "64"])
+    assert r.returncode == 0 and "expert success: 3/3" in r.stdout, r.stderr[-3000:]
+    r = cli(["train", "--suite", "libero_spatial", "--tasks", "1", "--demos", "1", "--videos", "1", "--variant",
+             "ssi", "--steps", "2", "--perception-steps", "2", "--out", "runs/ssi"])
+    assert r.returncode == 0 and "expert success: 3/3" in r.stdout, r.stderr[-3000:]
+    assert all(os.path.exists(tmp_path / "runs" / "ssi" / f"{m}.pt") for m in ("depth", "layout", "motion"))
+    r = cli(["eval", "--run", "runs/ssi", "--episodes", "1"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((tmp_path / "runs" / "ssi" / "eval-0.json").read_text())
+    assert res["setting"]["suite"] == "libero_spatial" and 0 < res["control_steps"] <= 600
 
 
 def test_libero_env_rollout_executes_position_targets_as_targets():
