@@ -1732,7 +1732,7 @@ def hdf5_files(folder: str, suite: str, tasks: list[int], per_task: int) -> list
 
 
 def cmd_collect(a) -> int:
-    out = a.out or os.path.join("data", f"{a.suite}_{a.robot}")
+    out = a.out or robot_data("data", a.suite, a.robot)
     kept, tried = collect(a.suite, a.robot, task_indices(a.suite, a.tasks), a.episodes, out, a.labels, a.seed,
                           a.image_size, a.format)
     size = sum(os.path.getsize(os.path.join(out, f)) for f in os.listdir(out) if f.endswith((".pt", ".hdf5")))
