@@ -319,6 +319,12 @@ def learns_perception(tc: TrainConfig) -> bool:
     return tc.variant != "oracle" and reads_ssi(module_configs(tc)["planner"])
 
 
+def needs_labels(tc: TrainConfig) -> bool:
+    """Whether a run's episodes must hold privileged labels: always at home, where they are cheap; on LIBERO, whose
+    label renders cost a third of a step, only for a variant that learns perception."""
+    return not on_libero(tc.suite) or learns_perception(tc)
+
+
 def reads_images(pcfg) -> bool:
     """False for the state ceiling: its rollouts need no camera at all."""
     return pcfg.use_rgb or reads_ssi(pcfg)
@@ -1516,19 +1522,20 @@ def collect(suite: str, robot: str, tasks: list[int], episodes: int, out: str, l
     return kept, tried
 
 
-def demo_files(folder: str, suite: str, tasks: list[int], per_task: int, skip: int = 0) -> list[tuple[str, int]]:
-    """(path, task) of kept demonstrations skip … skip+per_task−1 of each task, in seed order."""
-    out = []
+def demo_files(root: str, suite: str, robot: str, tasks: list[int], per_task: int, skip: int = 0,
+               labels: bool = True) -> list[tuple[str, int]]:
+    """(path, task) of the robot's kept demonstrations skip … skip+per_task−1 of each task, in seed order; too few
+    is one line naming the collect command that makes them (with --labels where the caller reads labels)."""
+    folder, out = robot_data(root, suite, robot), []
     for k in tasks:
         name = suite_tasks(suite)[k].name
         files = sorted((f for f in os.listdir(folder) if f.startswith(name + "-") and f.endswith(".pt")),
                        key=lambda f: int(f[len(name) + 1:-3])) if os.path.isdir(folder) else []
         if len(files) < skip + per_task:
-            robot = next((r for r in sim.ROBOTS if os.path.basename(folder) == f"{suite}_{r}"), "panda")
             raise ValueError(f"{folder} holds {len(files)} demonstrations of task {name!r}, {skip + per_task} "
                              f"needed; run: python ssi.py collect --suite {suite}"
                              f"{'' if robot == 'panda' else f' --robot {robot}'}"
-                             f"{'' if on_libero(suite) else ' --labels'} --episodes {skip + per_task}")
+                             f"{' --labels' if labels else ''} --episodes {skip + per_task}")
         out += [(os.path.join(folder, f), k) for f in files[skip:skip + per_task]]
     return out
 
@@ -1552,12 +1559,11 @@ def perception_files(tc: TrainConfig, tasks: list[int], root: str) -> tuple[list
     ones (its first tc.demos are the planner's demonstrations, as in the single-robot setting)."""
     train = []
     for robot, n in video_split(tc):
-        folder = robot_data(root, tc.suite, robot)
         head = min(n, tc.demos) if robot == tc.robot else n
-        train += demo_files(folder, tc.suite, tasks, head)
+        train += demo_files(root, tc.suite, robot, tasks, head)
         if n > head:
-            train += demo_files(folder, tc.suite, tasks, n - head, skip=tc.demos + tc.held_out)
-    test = demo_files(robot_data(root, tc.suite, tc.robot), tc.suite, tasks, tc.held_out, skip=tc.demos)
+            train += demo_files(root, tc.suite, robot, tasks, n - head, skip=tc.demos + tc.held_out)
+    test = demo_files(root, tc.suite, tc.robot, tasks, tc.held_out, skip=tc.demos)
     return train, test or train
 
 
@@ -1867,7 +1873,6 @@ def cmd_train(a) -> int:
         raise ValueError("--device cuda: no CUDA device is available here; valid: cpu")
     rank, world = distributed()
     tasks = task_indices(tc.suite, tc.tasks)
-    data = robot_data(a.data, tc.suite, tc.robot)
     files = hdf5_files(a.hdf5, tc.suite, tasks, tc.demos) if a.hdf5 else None   # before a run folder is made
     stages = ["collect", "depth", "layout", "motion", "planner"] if a.stage == "all" else [a.stage]
     if a.stage == "all" and not learns_perception(tc):
@@ -1884,12 +1889,13 @@ def cmd_train(a) -> int:
             if stage == "collect":
                 for robot, n in episodes_needed(tc).items():
                     kept, tried = collect(tc.suite, robot, tasks, n, robot_data(a.data, tc.suite, robot),
-                                          labels=not on_libero(tc.suite) or learns_perception(tc))
+                                          labels=needs_labels(tc))
                     print(f"expert success{'' if robot == tc.robot else f' ({robot} videos)'}: {kept}/{tried}")
             elif stage in ("depth", "layout", "motion"):
                 run_perception_stage(stage, tc, cfgs, a.data, tasks, device)
             elif stage == "replay":   # the run keeps what it replays: each demonstration's seed and actions
-                eps = [load_file(path, "episode") for path, _ in demo_files(data, tc.suite, tasks, tc.demos)]
+                eps = [load_file(path, "episode")
+                       for path, _ in demo_files(a.data, tc.suite, tc.robot, tasks, tc.demos)]
                 atomic_save({t.name: [(e["seed"], e["actions"]) for e in eps if e["task"] == t.name]
                              for t in (suite_tasks(tc.suite)[k] for k in tasks)}, os.path.join(run, "replay.pt"))
         if "planner" in stages and learns_perception(tc):
@@ -1905,7 +1911,7 @@ def cmd_train(a) -> int:
     barrier()
     if "planner" in stages:
         pcfg = cfgs["planner"]
-        files = files or demo_files(data, tc.suite, tasks, tc.demos)
+        files = files or demo_files(a.data, tc.suite, tc.robot, tasks, tc.demos, labels=needs_labels(tc))
         reads = "oracle" if tc.variant == "oracle" else sampling_of(tc.variant) if reads_ssi(pcfg) else \
             "state" if pcfg.state_dim else "rgb"
         cache_path = os.path.join(perception_dir(tc, tasks, a.data), f"ssi{CACHE_VERSION}-{reads}"
@@ -2551,19 +2557,26 @@ def cmd_tracks(a) -> int:
 def cmd_show(a) -> int:
     import cv2
     tc, cfgs = load_config(a.run)
-    if on_libero(tc.suite) or not learns_perception(tc):
-        raise ValueError(f"--run {a.run}: a {tc.variant} run on {tc.suite} has no perception modules to show; "
-                         f"valid: a run of a variant that reads the learned SSI on a home suite")
-    if a.task >= len(sim.SUITES[tc.suite]):
-        raise ValueError(f"--task {a.task}: {tc.suite} has tasks 0-{len(sim.SUITES[tc.suite]) - 1}")
+    if not learns_perception(tc):
+        raise ValueError(f"--run {a.run}: a {tc.variant} run has no perception modules to show; valid: a run of a "
+                         f"variant that reads the learned SSI")
+    embodiments = list(env_module(tc.suite).ROBOTS)
+    robots = a.robots or embodiments
+    if set(robots) - set(embodiments):
+        bad = sorted(set(robots) - set(embodiments))[0]
+        raise ValueError(f"--robots {bad}: not an embodiment of {tc.suite}; valid: {', '.join(embodiments)}")
+    n_tasks = len(suite_tasks(tc.suite))
+    if a.task >= n_tasks:
+        raise ValueError(f"--task {a.task}: {tc.suite} has tasks 0-{n_tasks - 1}")
     # a run that trained its planner holds its modules; one trained by --stage only, its perception folder
     src = a.run if os.path.exists(os.path.join(a.run, "motion.pt")) else \
         perception_dir(tc, task_indices(tc.suite, tc.tasks), a.data)
     composer = load_perception(src, cfgs, tc, sampling_of(tc.variant), torch.device("cpu"))
     tiles = []
-    for robot in a.robots:
-        env = sim.make_env(tc.suite, a.task, robot=robot)
-        obs, _ = env.reset(seed=eval_seed(a.task, 0))       # an unseen layout, the same for every embodiment
+    for robot in robots:
+        env = env_module(tc.suite).make_env(tc.suite, a.task, robot=robot)
+        # an unseen layout, the same for every embodiment; on LIBERO its first fixed initial state, as eval's
+        obs, _ = env.reset(options={"init_state": 0}) if on_libero(tc.suite) else env.reset(seed=eval_seed(a.task, 0))
         for _ in range(a.step):
             obs, _, terminated, truncated, _ = env.step(env.expert_action())
             if terminated or truncated:
@@ -2580,7 +2593,7 @@ def cmd_show(a) -> int:
     tmp = tmp_name(a.out, ".png")                   # cv2 picks the format from the extension
     cv2.imwrite(tmp, cv2.cvtColor(img.numpy(), cv2.COLOR_RGB2BGR))
     os.replace(tmp, a.out)
-    print(f"{a.out}: {', '.join(a.robots)} on {tc.suite} task {a.task}, step {a.step}, perception of {src}")
+    print(f"{a.out}: {', '.join(robots)} on {tc.suite} task {a.task}, step {a.step}, perception of {src}")
     return 0
 
 
@@ -2798,7 +2811,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     q = sub.add_parser("show", help="a frame of each embodiment with the SSI a run's perception draws on it")
     q.add_argument("--run", required=True, help="a run that reads the learned SSI (or one trained by --stage only)")
-    q.add_argument("--robots", nargs="+", default=list(sim.ROBOTS), choices=list(sim.ROBOTS))
+    q.add_argument("--robots", nargs="+", help="embodiments to show (default: all of the run's suite; LIBERO: panda)")
     q.add_argument("--task", type=_nonneg, default=0)
     q.add_argument("--step", type=_nonneg, default=40, help="expert steps into the episode (default 40)")
     q.add_argument("--data", default="data", help="where demonstrations are kept (finds a --stage run's modules)")

@@ -1830,6 +1830,8 @@ def test_ssi_perception_videos_from_other_embodiments_are_measured_on_the_target
     assert names[2].endswith("-videos:panda×8")
     with pytest.raises(ValueError, match=r"spatial_arx5 holds 4 .* --robot arx5 --labels --episodes 5"):
         ssi.perception_files(ssi.TrainConfig(videos=5, video_robots="arx5"), tasks, str(tmp_path))
+    with pytest.raises(ValueError, match=r"spatial_ur5 holds 0 .* --robot ur5 --episodes 1$"):  # no labels read
+        ssi.demo_files(str(tmp_path), "spatial", "ur5", tasks, 1, labels=False)
 
 
 def test_ssi_train_collects_and_learns_from_other_embodiments_videos(tmp_path):
@@ -2060,7 +2062,6 @@ def test_ssi_end_to_end_train_and_eval(_ssi_tiny_run):
 
 
 def test_ssi_show_draws_each_embodiments_frame_with_the_runs_ssi(_ssi_tiny_run):
-    import cv2
     r = _cli(["show", "--run", "runs/tiny", "--robots", "panda", "hand", "--step", "3", "--out", "emb.png"],
              _ssi_tiny_run)
     assert r.returncode == 0 and "panda, hand on goal task 0" in r.stdout, r.stderr[-3000:]
@@ -2069,6 +2070,8 @@ def test_ssi_show_draws_each_embodiments_frame_with_the_runs_ssi(_ssi_tiny_run):
     assert (img[:, :256] - img[:, 256:]).abs().mean() > 1   # the arm and the hand differ
     r = _cli(["show", "--run", "runs/tiny", "--task", "10", "--out", "x.png"], _ssi_tiny_run)
     assert _one_line_error(r, "--task 10", "0-9") and not (_ssi_tiny_run / "x.png").exists()
+    r = _cli(["show", "--run", "runs/tiny", "--robots", "panda", "ur6", "--out", "x.png"], _ssi_tiny_run)
+    assert _one_line_error(r, "--robots ur6", "kinova") and not (_ssi_tiny_run / "x.png").exists()
 
 
 def test_ssi_eval_outcomes_do_not_depend_on_the_batch(_ssi_tiny_run):
@@ -2129,14 +2132,14 @@ def test_ssi_ladder_oracle_rung(_ssi_tiny_run):
 
 
 def test_ssi_hybrid_sampling_queries_more_moving_points(_ssi_tiny_run):
-    files = ssi.demo_files(str(_ssi_tiny_run / "data" / "goal_panda"), "goal", [0, 1], 3)
+    files = ssi.demo_files(str(_ssi_tiny_run / "data"), "goal", "panda", [0, 1], 3)
     share = ssi.sampling_figures(files, ssi.TrainConfig(suite="goal"), stride=4)
     # agentview is a fixed camera: a uniform point moves only if it lands on the arm or what it carries
     assert share["moving_share_agentview_hybrid"] > 1.5 * share["moving_share_agentview_uniform"] + 0.02, share
 
 
 def test_ssi_track_targets_stay_bounded_and_a_diverged_stage_stops(_ssi_tiny_run, tmp_path):
-    files = ssi.demo_files(str(_ssi_tiny_run / "data" / "goal_panda"), "goal", [0], 3)   # open the drawer
+    files = ssi.demo_files(str(_ssi_tiny_run / "data"), "goal", "panda", [0], 3)   # open the drawer
     g = torch.Generator().manual_seed(0)
     far = 0.0
     for path, _ in files:   # the eye-in-hand camera passes close to the cabinet: some points project far away
@@ -2754,6 +2757,11 @@ def test_libero_env_ssi_variant_trains_and_evaluates_through_the_cli(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads((tmp_path / "runs" / "ssi" / "eval-0.json").read_text())
     assert res["setting"]["suite"] == "libero_spatial" and 0 < res["control_steps"] <= 600
+    r = cli(["show", "--run", "runs/ssi", "--step", "2", "--out", "show.png"])     # LIBERO's one embodiment
+    assert r.returncode == 0 and "panda on libero_spatial task 0" in r.stdout, r.stderr[-3000:]
+    assert cv2.imread(str(tmp_path / "show.png")).shape == (256, 256, 3)
+    r = cli(["show", "--run", "runs/ssi", "--robots", "hand", "--out", "hand.png"])
+    assert _one_line_error(r, "--robots hand", "panda"), r.stderr[-3000:]
 
 
 def test_libero_env_rollout_executes_position_targets_as_targets():
