@@ -2562,9 +2562,9 @@ def cmd_show(a) -> int:
                          f"variant that reads the learned SSI")
     embodiments = list(env_module(tc.suite).ROBOTS)
     robots = a.robots or embodiments
-    if set(robots) - set(embodiments):
-        bad = sorted(set(robots) - set(embodiments))[0]
-        raise ValueError(f"--robots {bad}: not an embodiment of {tc.suite}; valid: {', '.join(embodiments)}")
+    bad = [r for r in robots if r not in embodiments]
+    if bad:
+        raise ValueError(f"--robots {bad[0]}: not an embodiment of {tc.suite}; valid: {', '.join(embodiments)}")
     n_tasks = len(suite_tasks(tc.suite))
     if a.task >= n_tasks:
         raise ValueError(f"--task {a.task}: {tc.suite} has tasks 0-{n_tasks - 1}")
