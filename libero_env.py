@@ -5,7 +5,9 @@ language-conditioned tasks (libero_spatial, libero_object, libero_goal, libero_1
 states. The evaluation protocol is ATM's (Wen et al., 2024): episode i of a task starts from initial state i and
 fails if the task is not done within 600 control steps. This module is an optional backend that offers those tasks
 (and LIBERO-PRO's perturbed suites, which share LIBERO's benchmark dict) through the same environment interface as
-sim.py, plus a scripted expert that reads privileged object poses to record demonstrations.
+sim.py, plus a scripted expert that reads privileged object poses to record demonstrations: it picks and places
+("on"/"in" goals), opens drawers by their handles and turns stove knobs ("open"/"turnon"); a task that must close
+something (libero_10's bottom drawer and microwave) gets no script, and the expert holds still.
 
 LIBERO and robosuite are imported inside the functions that need them, so this module imports without them; they
 live in their own environment (requirements-libero.txt: LIBERO pins mujoco 3.17, the project mujoco 4).
@@ -29,7 +31,8 @@ LIBERO's demonstration files (robomimic's HDF5 layout; ssi.py reads and writes t
 ee_pos, ee_ori, gripper_states and joint_states: robomimic_proprio turns them into the proprio above,
 robomimic_obs back, and env.robomimic_record() is what a step adds for them (MuJoCo state, finger positions).
 
-Initial states: reset(options={"init_state": i}) starts from LIBERO's fixed state i (evaluation); reset(seed=s)
+Initial states: reset(options={"init_state": i}) starts from LIBERO's fixed state i (evaluation; the same actions give
+the same rollout every time, which LIBERO's own set_init_state does not promise); reset(seed=s)
 draws a fresh placement from the task's BDDL regions (demonstrations: LIBERO's samplers, seeded per task and seed,
 so they differ from the 50 evaluation states). Either way the scene then settles for a few zero-action steps, as
 LIBERO's evaluation does, before step 0.
@@ -109,6 +112,9 @@ class LiberoConfig:
     clearance: float = 0.06         # the carried object's bottom clears the target's top by this much
     place_gap: float = 0.015        # release with the object's bottom this far above the target's surface
     phase_steps: int = 80           # a waypoint not reached in this many steps is given up (the next phase starts)
+    back: float = 0.08              # back off this far from an opened drawer's handle
+    twist: float = 1.6              # rad a stove's knob is turned (on beyond 0.5; it sticks, then gives)
+    twist_steps: int = 60           # steps the twist ramps over
     fresh_seed_base: int = 1_000_003  # numpy seeds of fresh placements start here, away from the small seeds
 
 
@@ -362,10 +368,12 @@ class Observation(dict):
 
 @dataclass
 class _Op:
-    """One pick-and-place of the expert: grasp obj, put it on / in target (a LIBERO goal predicate)."""
-    kind: str                      # "on" | "in"
+    """One step of the expert's plan: a pick-and-place (kind "on" / "in": grasp obj, put it on / in target, both
+    named as in LIBERO's goal predicates) or a fixture's articulation (kind "open": obj a drawer's region, "turnon":
+    obj a stove; target None)."""
+    kind: str
     obj: str
-    target: str
+    target: str = None
     phase: int = 0
     t: int = 0                     # steps spent in the phase
     grasp: tuple = None            # (offset from the object's body origin in its frame (3,), yaw) chosen at phase 0
@@ -375,7 +383,11 @@ class _Op:
 class LiberoEnv:
     """One LIBERO task. Build with make_env(); the gym-style API is reset / step / expert_action / close."""
 
-    PHASES = ("above", "descend", "close", "lift", "carry", "lower", "open", "retreat", "done")
+    # each op kind's phases, in order; an op whose phase reaches "done" is over
+    PICK = ("above", "descend", "close", "lift", "carry", "lower", "open", "retreat", "done")
+    PHASES = {"on": PICK, "in": PICK,
+              "open": ("front", "reach", "close", "pull", "open", "back", "retreat", "turn", "done"),   # by its handle
+              "turnon": ("above", "descend", "close", "twist", "open", "retreat", "done")}   # a stove's knob
 
     def __init__(self, suite: str, task: LiberoTask, robot: str, image_size: int, seed: int, render: bool,
                  cameras: list, max_steps: int, cfg: LiberoConfig):
@@ -452,8 +464,15 @@ class LiberoEnv:
             i, states = options["init_state"], self._fixed_states()
             if not isinstance(i, int) or isinstance(i, bool) or not 0 <= i < len(states):
                 raise ValueError(f"init_state must be an int in 0..{len(states) - 1}, got {i!r}")
+            # the same rollout from the same state: the reset's placement seeded (it draws from numpy's global
+            # generator), the solver's warm start cleared and the gripper's command ramp (robosuite steps it 0.2 a
+            # step from where the last episode left it) zeroed, which set_init_state all leaves as they were
+            self._env.seed(i)
             self._env.reset()
             self._env.set_init_state(states[i].numpy())
+            self.data.qacc_warmstart[:] = 0.0
+            gripper = self._raw.robots[0].gripper
+            gripper.current_action = gripper.current_action * 0.0
         else:
             if seed is not None:    # per task, so the same seed gives a different placement in every task
                 self._rng = random.Random(f"{self.suite}/{self.task.name}/{seed}")
@@ -650,22 +669,71 @@ class LiberoEnv:
 
     # ---------------------------------------------------------------- scripted expert
     def _plan(self) -> list:
-        """The expert's ops: one pick-and-place per "on"/"in" goal predicate; the others (open, close, turnon)
-        have no script yet, so a task with them gets none and the expert holds still (libero_goal's and
-        libero_10's tasks that open, close or turn on a fixture)."""
-        if any(g[0] not in ("on", "in") or len(g) != 3 for g in self.task.goal):
+        """The expert's ops for the task's goal predicates: drawers opened and stoves turned on first (and a closed
+        drawer that something must go "in" opened), then one pick-and-place per "on"/"in". A predicate with no
+        script gives no plan, and the expert holds still: closing (libero_10's bottom drawer, low beside the arm's
+        base, which its forearm hits; its microwave's hinged door)."""
+        goal = self.task.goal
+        if not all(self._scripted(g) for g in goal):
             return []
-        return [_Op(g[0], g[1], g[2]) for g in self.task.goal]
+        first = [_Op(g[0], g[1]) for g in goal if g[0] in ("open", "turnon")]
+        for g in goal:
+            if (g[0] == "in" and self._joint(g[2]) is not None and not self._raw._eval_predicate(["open", g[2]])
+                    and all(op.obj != g[2] for op in first)):
+                first.append(_Op("open", g[2]))
+        return first + [_Op(*g) for g in goal if g[0] in ("on", "in")]
+
+    def _scripted(self, predicate: list) -> bool:
+        """The expert has a script for this goal predicate: a pick-and-place, a drawer's slide opened, or a knob
+        turned on."""
+        kind = predicate[0]
+        if kind in ("on", "in"):
+            return len(predicate) == 3
+        j = self._joint(predicate[1]) if kind in ("open", "turnon") else None
+        wanted = mujoco.mjtJoint.mjJNT_SLIDE if kind == "open" else mujoco.mjtJoint.mjJNT_HINGE
+        return j is not None and int(self.model.jnt_type[j]) == wanted
+
+    def _holds(self, op: _Op) -> bool:
+        """The op's goal predicate holds now."""
+        return bool(self._raw._eval_predicate([op.kind, op.obj] + ([op.target] if op.target else [])))
+
+    def _joint(self, name: str) -> int | None:
+        """The joint a fixture predicate reads: a region's (a drawer's slide) or a fixture's first; None if none."""
+        raw = self._raw
+        owner = raw.object_sites_dict.get(name, raw.fixtures_dict.get(name))
+        joints = getattr(owner, "joints", None)
+        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, joints[0]) if joints else None
+
+    def _articulation(self, op: _Op) -> tuple:
+        """(joint id, world direction that opens / turns on (3,), the geom the gripper takes), chosen once per op:
+        the joint moves toward the far end of its range from 0 (LIBERO's drawers open at -0.16 m, its stove is on
+        beyond 0.5 rad); a drawer is taken by its handle, the geom of the drawer that stands out furthest, a knob
+        by its highest geom."""
+        if "joint" not in op.memo:
+            m, d = self.model, self.data
+            j = self._joint(op.obj)
+            lo, hi = m.jnt_range[j].tolist()
+            sign = -1.0 if -lo > hi else 1.0
+            b = int(m.jnt_bodyid[j])
+            axis = sign * torch.from_numpy(d.xmat[b].reshape(3, 3) @ m.jnt_axis[j]).double()
+            geoms = [g for g in range(m.ngeom) if self._geom_body[g] == b and (m.geom_contype[g] or m.geom_conaffinity[g])]
+            if op.kind == "turnon":
+                part = max(geoms, key=lambda g: float(d.geom_xpos[g][2]))
+            else:
+                part = max(geoms, key=lambda g: float(torch.from_numpy(d.geom_xpos[g]).double() @ axis))
+            op.memo.update(joint=j, axis=axis, part=part, far=lo if sign < 0 else hi)
+        return op.memo["joint"], op.memo["axis"], op.memo["part"]
 
     def expert_action(self) -> torch.Tensor:
         """The scripted expert's next action (7,) float32 in the current state (call after reset)."""
         if self._ops is None:
             raise ValueError("expert_action() needs reset() first")
-        while self._ops and self._ops[0].phase == len(self.PHASES) - 1:
+        while self._ops and self._ops[0].phase == len(self.PHASES[self._ops[0].kind]) - 1:
             self._ops.pop(0)
         if not self._ops:
-            return self._act(None, None, -1.0)
-        return self._op_action(self._ops[0]).float()
+            return self._act(None, None, -1.0).float()
+        op = self._ops[0]
+        return (self._op_action(op) if op.kind in ("on", "in") else self._fixture_action(op)).float()
 
     def replan_expert(self) -> None:
         """Restart the expert from the current state: an op whose goal predicate holds is dropped; a held object
@@ -674,10 +742,10 @@ class LiberoEnv:
             raise ValueError("replan_expert() needs reset() first")
         ops = []
         for op in self._plan():
-            if self._raw._eval_predicate([op.kind, op.obj, op.target]):
+            if self._holds(op):
                 continue
-            if not ops and self._held(op.obj):
-                op.phase = self.PHASES.index("lift")
+            if not ops and op.kind in ("on", "in") and self._held(op.obj):
+                op.phase = self.PICK.index("lift")
                 op.grasp = (None, self._yaw_now())
             ops.append(op)
         self._ops = ops
@@ -692,20 +760,33 @@ class LiberoEnv:
                 return True
         return False
 
+    def _near_yaw(self, yaw: float) -> float:
+        """yaw, or the same grasp a half turn on while the hand is turned that way (after opening a drawer, its
+        fingers' axis the other way round than at LIBERO's start pose): the shorter turn of the wrist."""
+        _, R = self._tool()
+        Rz = R @ _DOWN.T
+        now = math.atan2(float(Rz[1, 0]), float(Rz[0, 0]))
+        far = abs(math.remainder(yaw - now, 2 * math.pi)) > 2 * math.pi / 3
+        return yaw + math.pi if far and abs(now) > 2 * math.pi / 3 else yaw
+
     def _yaw_now(self) -> float:
         _, R = self._tool()
         Rz = R @ _DOWN.T
         return _wrap_half(math.atan2(float(Rz[1, 0]), float(Rz[0, 0])))
 
-    def _act(self, target: torch.Tensor | None, yaw: float | None, grip: float, speed: float = 1.0) -> torch.Tensor:
-        """Proportional action toward a tool position (and the down orientation turned by yaw)."""
+    def _act(self, target: torch.Tensor | None, yaw: float | None, grip: float, speed: float = 1.0,
+             rot: torch.Tensor | None = None) -> torch.Tensor:
+        """Proportional action toward a tool position and orientation: rot (3, 3), or pointing down turned by yaw
+        (neither: the orientation is left as it is)."""
         a = torch.zeros(7, dtype=torch.float64)
         a[6] = grip
+        p, R = self._tool()
         if target is not None:
-            p, R = self._tool()
             a[:3] = (self.cfg.gain * (target - p)).clamp(-speed, speed)
-            if yaw is not None:   # the goal orientation is reached in one step (OSC sets goal = now + delta)
-                a[3:6] = (_rot_vec(_rot_z(yaw) @ _DOWN @ R.T) / 0.5).clamp(-1.0, 1.0)
+        if rot is None and yaw is not None and target is not None:
+            rot = _rot_z(yaw) @ _DOWN
+        if rot is not None:   # the goal orientation is reached in one step (OSC sets goal = now + delta)
+            a[3:6] = (_rot_vec(rot @ R.T) / 0.5).clamp(-1.0, 1.0)
         return a
 
     def _choose_grasp(self, op: _Op) -> tuple:
@@ -775,7 +856,7 @@ class LiberoEnv:
 
     def _op_action(self, op: _Op) -> torch.Tensor:
         cfg = self.cfg
-        name = self.PHASES[op.phase]
+        name = self.PICK[op.phase]
         p, _ = self._tool()
         o, R = self._pose(op.obj)
         if name in ("above", "descend") and (op.grasp is None or float((o - op.memo["o"]).norm()) > 0.01):
@@ -783,17 +864,10 @@ class LiberoEnv:
             if op.grasp is not None:
                 op.phase, op.t, name = 0, 0, "above"
             op.grasp, op.memo["o"] = self._choose_grasp(op), o
-        off, yaw = op.grasp
+        off, yaw = op.grasp[0], self._near_yaw(op.grasp[1])
         nxt = False
-        if name in ("above", "descend"):
-            g = o + R @ off
-            if name == "above":
-                g[2] += cfg.approach
-            a = self._act(g, yaw, -1.0, 1.0 if name == "above" else cfg.descend_speed)
-            nxt = float((g - p).norm()) < (0.01 if name == "above" else cfg.tol)
-        elif name in ("close", "open"):
-            a = self._act(None, None, 1.0 if name == "close" else -1.0)
-            nxt = op.t + 1 >= (cfg.close_steps if name == "close" else cfg.open_steps)
+        if name in ("above", "descend", "close", "open"):
+            a, nxt = self._from_above(name, op.t, o + R @ off, yaw, p)
         elif name in ("lift", "carry", "lower"):
             xy, surface, top = self._target(op)
             lo, _ = self._extent(op.obj)
@@ -839,6 +913,96 @@ class LiberoEnv:
         if nxt or op.t >= cfg.phase_steps:
             op.phase, op.t = op.phase + 1, 0
         return a
+
+    def _fixture_action(self, op: _Op) -> torch.Tensor:
+        """A drawer opened by its handle (the gripper level, facing the drawer, fingers closing vertically on the
+        handle, pulled out to the end of the slide: from above, the drawer over it blocks the open fingers), or a
+        stove's knob grasped from above and turned."""
+        cfg = self.cfg
+        name = self.PHASES[op.kind][op.phase]
+        j, out, part = self._articulation(op)
+        p, _ = self._tool()
+        h = torch.from_numpy(self.data.geom_xpos[part]).clone()
+        q = float(self.data.qpos[self.model.jnt_qposadr[j]])
+        if op.kind == "open" and "face" not in op.memo:
+            op.memo["face"] = self._facing(-out)
+        face = op.memo.get("face")
+        nxt = False
+        if op.kind == "open":
+            if name in ("front", "reach"):
+                g = h + out * (cfg.approach if name == "front" else 0.0)
+                a = self._act(g, None, -1.0, 1.0 if name == "front" else cfg.descend_speed, rot=face)
+                err = float(_rot_vec(face @ self._tool()[1].T).norm())
+                nxt = float((g - p).norm()) < (0.01 if name == "front" else cfg.tol) and err < 0.1
+            elif name in ("close", "open"):
+                a = self._act(None, None, 1.0 if name == "close" else -1.0, rot=face)
+                nxt = op.t + 1 >= (cfg.close_steps if name == "close" else cfg.open_steps)
+            elif name == "retreat":   # up, still level: turning down beside the opened drawer would hit it
+                a, nxt = self._retreat(op, p)
+            elif name == "turn":      # then down, a quarter turn about the fingers' axis (no twist of the wrist)
+                level = face[:, 1]
+                down = _rot_z(math.atan2(float(level[1]), float(level[0]))) @ _DOWN
+                a = self._act(None, None, -1.0, rot=down)
+                nxt = float(_rot_vec(down @ self._tool()[1].T).norm()) < 0.1
+            else:   # pull to the slide's end (a little past it: the fingers give), or back off
+                if name not in op.memo:
+                    op.memo[name] = p + out * (abs(op.memo["far"] - q) + 0.02 if name == "pull" else cfg.back)
+                g = op.memo[name]
+                a = self._act(g, None, 1.0 if name == "pull" else -1.0, 0.5, rot=face)
+                nxt = abs(op.memo["far"] - q) < 0.005 if name == "pull" else float((g - p).norm()) < 0.01
+        else:   # turnon: grasp the knob across its narrow side and twist it about its (vertical) hinge
+            if op.grasp is None:
+                R = torch.from_numpy(self.data.geom_xmat[part].reshape(3, 3)).double()
+                half = torch.from_numpy(self.model.geom_aabb[part][3:]).double()
+                level = [k for k in range(3) if abs(float(R[2, k])) < 0.7]
+                narrow = R[:, min(level, key=lambda k: float(half[k]))]
+                op.grasp = (None, _wrap_half(math.atan2(float(narrow[1]), float(narrow[0])) - math.pi / 2))
+            yaw = op.grasp[1]
+            if name in ("above", "descend", "close", "open"):
+                a, nxt = self._from_above(name, op.t, h, yaw, p)
+            elif name == "twist":
+                if name not in op.memo:
+                    op.memo[name] = p
+                turn = math.copysign(min(cfg.twist, cfg.twist * (op.t + 1) / cfg.twist_steps), float(out[2]))
+                a = self._act(op.memo[name], yaw + turn, 1.0)
+                nxt = op.t + 1 >= cfg.twist_steps and self._holds(op)
+            else:
+                a, nxt = self._retreat(op, p)
+        op.t += 1
+        if nxt or op.t >= cfg.phase_steps:
+            op.phase, op.t = op.phase + 1, 0
+        return a
+
+    def _from_above(self, name: str, t: int, g: torch.Tensor, yaw: float, p: torch.Tensor) -> tuple:
+        """The phases a pick and a knob share, pointing down turned by yaw: hover above the grasp point g (3,),
+        descend onto it, close, open: (action, phase over)."""
+        cfg = self.cfg
+        if name in ("above", "descend"):
+            if name == "above":
+                g = g.clone()
+                g[2] += cfg.approach
+            a = self._act(g, yaw, -1.0, 1.0 if name == "above" else cfg.descend_speed)
+            return a, float((g - p).norm()) < (0.01 if name == "above" else cfg.tol)
+        a = self._act(None, None, 1.0 if name == "close" else -1.0)
+        return a, t + 1 >= (cfg.close_steps if name == "close" else cfg.open_steps)
+
+    def _retreat(self, op: _Op, p: torch.Tensor) -> tuple:
+        """Open, straight up: (action, reached)."""
+        if "rz" not in op.memo:
+            op.memo["rz"] = float(p[2]) + 0.08
+        g = p.clone()
+        g[2] = op.memo["rz"]
+        return self._act(g, None, -1.0), float(p[2]) > op.memo["rz"] - 0.01
+
+    @staticmethod
+    def _facing(direction: torch.Tensor) -> torch.Tensor:
+        """The grip site's rotation pointing along a horizontal direction, its fingers closing vertically (its x
+        axis up: of the two such poses, the one whose fingers held LIBERO's drawer handles)."""
+        z = direction.double().clone()
+        z[2] = 0.0
+        z = z / z.norm()
+        x = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+        return torch.stack([x, torch.linalg.cross(z, x), z], 1)
 
 
 def make_env(suite: str, task, robot: str = "panda", image_size: int = 128, seed: int = 0, render: bool = True,

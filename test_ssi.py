@@ -2676,6 +2676,32 @@ def test_libero_env_observation_step_and_expert_episode():
         env.close()
 
 
+def test_libero_env_expert_opens_drawers_and_turns_on_the_stove():
+    """libero_goal's fixture tasks from init state 0, physics only: the expert opens the middle drawer by its handle
+    and turns the stove's knob on, each well within the limit; the drawer the bowl must go in is opened first. An
+    init state gives the same rollout again after another episode (what outlives LIBERO's set_init_state is reset)."""
+    pytest.importorskip("libero")
+    for task, plan in ((0, ["open"]), (7, ["turnon"]), (3, ["open", "in"])):
+        env = libero_env.make_env("libero_goal", task, render=False)
+        try:
+            ends = []
+            for _ in range(2 if task == 0 else 1):
+                env.reset(options={"init_state": 0})
+                assert [op.kind for op in env._ops] == plan and not env.success()
+                if task == 3:
+                    break
+                while True:
+                    _, _, terminated, truncated, info = env.step(env.expert_action())
+                    if terminated or truncated:
+                        break
+                assert info["success"] and env._t < 300, (task, env._t)
+                ends.append((env._t, env.proprio()))
+            if task == 0:
+                assert ends[0][0] == ends[1][0] and torch.equal(ends[0][1], ends[1][1])
+        finally:
+            env.close()
+
+
 def test_libero_env_privileged_labels_of_an_expert_episode():
     """sim.record_episode's labels on LIBERO's model and renderer: metric depth, the segmentation on the objects,
     each task object's box around its body's projection in agentview, a group per movable object and fixture, and
