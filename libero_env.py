@@ -809,7 +809,8 @@ class LiberoEnv:
             world[2] = top - min(cfg.grasp_depth, height / 2)
             return (world - p) @ R, yaw
         # rim grasp: candidate points around the rim (in the object's frame, so a tilted bowl works too), the
-        # first whose open fingers (4 cm either side of the rim) reach the grasp height past walls and neighbours
+        # first whose open fingers (4 cm either side of the rim, their outer faces 5.5) reach the grasp height past
+        # walls and neighbours (a drawer's, round a bowl in it)
         radius = min(float(size[k]) for k in side) / 2 - cfg.rim_inset
         sign = 1.0 if float(R[2, up]) > 0 else -1.0
         rim = (hi if sign > 0 else lo)[up] - sign * cfg.rim_depth
@@ -827,7 +828,7 @@ class LiberoEnv:
             radial = radial / radial.norm().clamp_min(1e-9)
             tangent = torch.stack([-radial[1], radial[0], radial[2]])
             wall = max(self._floor_below(*(point + r * radial + t * tangent)[:2].tolist(), top + cfg.approach, skip)
-                       for r in (-0.045, -0.035, 0.035, 0.045) for t in (-0.01, 0.01))
+                       for r in (-0.055, -0.045, -0.035, 0.035, 0.045, 0.055) for t in (-0.01, 0.01))
             heading = math.atan2(float(radial[1]), float(radial[0]))
             # free fingers first, then the side nearest +y: the arm reaches it without turning its wrist
             score = (wall > float(point[2]) - 0.005, abs(math.remainder(heading - math.pi / 2, 2 * math.pi)), wall)
