@@ -763,16 +763,18 @@ class LiberoEnv:
     def _near_yaw(self, yaw: float) -> float:
         """yaw, or the same grasp a half turn on while the hand is turned that way (after opening a drawer, its
         fingers' axis the other way round than at LIBERO's start pose): the shorter turn of the wrist."""
-        _, R = self._tool()
-        Rz = R @ _DOWN.T
-        now = math.atan2(float(Rz[1, 0]), float(Rz[0, 0]))
+        now = self._tool_yaw()
         far = abs(math.remainder(yaw - now, 2 * math.pi)) > 2 * math.pi / 3
         return yaw + math.pi if far and abs(now) > 2 * math.pi / 3 else yaw
 
-    def _yaw_now(self) -> float:
+    def _tool_yaw(self) -> float:
+        """The tool's turn about world z from the down orientation, in (-pi, pi]."""
         _, R = self._tool()
         Rz = R @ _DOWN.T
-        return _wrap_half(math.atan2(float(Rz[1, 0]), float(Rz[0, 0])))
+        return math.atan2(float(Rz[1, 0]), float(Rz[0, 0]))
+
+    def _yaw_now(self) -> float:
+        return _wrap_half(self._tool_yaw())
 
     def _act(self, target: torch.Tensor | None, yaw: float | None, grip: float, speed: float = 1.0,
              rot: torch.Tensor | None = None) -> torch.Tensor:
@@ -780,11 +782,13 @@ class LiberoEnv:
         (neither: the orientation is left as it is)."""
         a = torch.zeros(7, dtype=torch.float64)
         a[6] = grip
+        if rot is None and yaw is not None and target is not None:
+            rot = _rot_z(yaw) @ _DOWN
+        if target is None and rot is None:
+            return a
         p, R = self._tool()
         if target is not None:
             a[:3] = (self.cfg.gain * (target - p)).clamp(-speed, speed)
-        if rot is None and yaw is not None and target is not None:
-            rot = _rot_z(yaw) @ _DOWN
         if rot is not None:   # the goal orientation is reached in one step (OSC sets goal = now + delta)
             a[3:6] = (_rot_vec(rot @ R.T) / 0.5).clamp(-1.0, 1.0)
         return a
@@ -902,12 +906,7 @@ class LiberoEnv:
                     nxt = bottom < surface + cfg.place_gap + 0.005 or still >= 3
             a = self._act(g, yaw, 1.0, 1.0 if name != "lower" else 0.5)
         elif name == "retreat":
-            if "rz" not in op.memo:
-                op.memo["rz"] = float(p[2]) + 0.08
-            g = p.clone()
-            g[2] = op.memo["rz"]
-            a = self._act(g, None, -1.0)
-            nxt = float(p[2]) > op.memo["rz"] - 0.01
+            a, nxt = self._retreat(op, p)
         else:
             a = self._act(None, None, -1.0)
         op.t += 1
@@ -936,8 +935,7 @@ class LiberoEnv:
                 err = float(_rot_vec(face @ self._tool()[1].T).norm())
                 nxt = float((g - p).norm()) < (0.01 if name == "front" else cfg.tol) and err < 0.1
             elif name in ("close", "open"):
-                a = self._act(None, None, 1.0 if name == "close" else -1.0, rot=face)
-                nxt = op.t + 1 >= (cfg.close_steps if name == "close" else cfg.open_steps)
+                a, nxt = self._grip(name, op.t, rot=face)
             elif name == "retreat":   # up, still level: turning down beside the opened drawer would hit it
                 a, nxt = self._retreat(op, p)
             elif name == "turn":      # then down, a quarter turn about the fingers' axis (no twist of the wrist)
@@ -984,8 +982,13 @@ class LiberoEnv:
                 g[2] += cfg.approach
             a = self._act(g, yaw, -1.0, 1.0 if name == "above" else cfg.descend_speed)
             return a, float((g - p).norm()) < (0.01 if name == "above" else cfg.tol)
-        a = self._act(None, None, 1.0 if name == "close" else -1.0)
-        return a, t + 1 >= (cfg.close_steps if name == "close" else cfg.open_steps)
+        return self._grip(name, t)
+
+    def _grip(self, name: str, t: int, rot: torch.Tensor | None = None) -> tuple:
+        """Close or open the fingers in place for the configured number of steps, holding rot (3, 3) if given:
+        (action, phase over)."""
+        a = self._act(None, None, 1.0 if name == "close" else -1.0, rot=rot)
+        return a, t + 1 >= (self.cfg.close_steps if name == "close" else self.cfg.open_steps)
 
     def _retreat(self, op: _Op, p: torch.Tensor) -> tuple:
         """Open, straight up: (action, reached)."""
