@@ -100,11 +100,15 @@ class PlannerConfig:
     warmup: int = 500
     ema_power: float = 0.75
     ema_max: float = 0.9999
+    bf16: bool = False                   # train under bfloat16 autocast where the device has bf16 matrix units
+                                         # (bf16_supported); elsewhere, and always when sampling, float32
 
     @classmethod
     def paper(cls, **overrides) -> "PlannerConfig":
-        """The paper's shape: 128² inputs, 8×8×128 grids, 7-layer transformer, 64 points per view, 100 DDPM steps."""
-        return cls._make({}, overrides)
+        """The paper's shape: 128² inputs, 8×8×128 grids, 7-layer transformer, 64 points per view, 100 DDPM steps;
+        trained under bf16 autocast, which about halves its step on a CPU with bf16 units (the cpu preset's small
+        products gain too little beside the casts)."""
+        return cls._make(dict(bf16=True), overrides)
 
     @classmethod
     def cpu(cls, **overrides) -> "PlannerConfig":
@@ -161,7 +165,7 @@ class PlannerConfig:
 
     def arch(self) -> dict:
         """The fields that shape the weights (what a state_dict must agree on)."""
-        train_only = {"n_action_steps", "lr", "betas", "weight_decay", "warmup", "ema_power", "ema_max"}
+        train_only = {"n_action_steps", "lr", "betas", "weight_decay", "warmup", "ema_power", "ema_max", "bf16"}
         return {k: v for k, v in dataclasses.asdict(self).items() if k not in train_only}
 
 
@@ -745,12 +749,26 @@ def make_optimizer(model: DAP, total_steps: int) -> tuple[torch.optim.Optimizer,
     return opt, torch.optim.lr_scheduler.LambdaLR(opt, factor)
 
 
+def bf16_supported(device: torch.device | str = "cpu") -> bool:
+    """Whether bfloat16 matrix products run natively: a CUDA GPU that supports bf16, or a CPU with AVX512-BF16 or
+    AMX (where oneDNN's bf16 products are ~4× its float32 ones; elsewhere bf16 is emulated, slower than float32)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return device.type == "cpu" and torch.backends.mkldnn.is_available() and \
+        torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
 def train_step(model: nn.Module, ema: EMA | None, opt: torch.optim.Optimizer, sched, obs: dict,
                actions: torch.Tensor) -> float:
     """One optimisation step; returns the loss. `model` is a DAP or a DistributedDataParallel around one: the loss
-    goes through its __call__ (DAP.forward) so that DDP's gradient hooks fire."""
+    goes through its __call__ (DAP.forward) so that DDP's gradient hooks fire. With cfg.bf16 on a device that
+    supports it, the forward pass runs under bfloat16 autocast (weights, gradients and AdamW stay float32)."""
     model.train()
-    loss = model(obs, actions)
+    dap = getattr(model, "module", model)
+    device = next(dap.parameters()).device
+    with torch.autocast(device.type, torch.bfloat16, enabled=dap.cfg.bf16 and bf16_supported(device)):
+        loss = model(obs, actions)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()

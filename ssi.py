@@ -55,11 +55,13 @@ import sim
 # boxes and exact tracks; the ceiling of the interface itself), "state" reads the privileged object state and no
 # image (the ceiling of perfect perception), and "replay" trains nothing: it replays each demonstration's recorded
 # actions from that demonstration's own initial state (what the simulator's determinism allows), its planner config
-# unused.
+# unused. The state planner also trains under bf16 autocast (planner.train_step): without image CNNs its step is
+# the U-Net's matrix products, 1.27× faster in bf16 on this CPU at the same success (README); the cpu preset's image
+# variants gain only 6–13%, so they stay float32.
 VARIANT_INPUTS = {**planner.VARIANTS, "uniform": planner.VARIANTS["ssi"],
                   "oracle": {**planner.VARIANTS["ssi"], "depth_channels": 1},
                   "state": dict(use_rgb=False, use_depth=False, use_layout=False, use_tracks=False,
-                                state_dim=sim.STATE_DIM),
+                                state_dim=sim.STATE_DIM, bf16=True),
                   "replay": planner.VARIANTS["dp"]}
 VARIANTS = tuple(VARIANT_INPUTS)
 PRESETS = ("cpu", "paper")
@@ -1840,6 +1842,8 @@ def train_config(a) -> tuple[TrainConfig, dict]:
                          f"{', '.join(v for v in VARIANTS if v != 'oracle')}")
     chosen = {k: v for k, v in (("down_dims", a.unet), ("grid", a.grid), ("keypoints", a.keypoints), ("lr", a.lr))
               if v}
+    if a.bf16 is not None:
+        chosen["bf16"] = a.bf16
     if chosen:
         cfgs["planner"] = planner.PlannerConfig(**{**asdict(cfgs["planner"]), **chosen})
     return tc, cfgs
@@ -2715,6 +2719,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--unet", type=_unet, default=None, help="planner U-Net channels per level, e.g. 64-128-256 "
                                                               "(default: the preset's)")
     q.add_argument("--lr", type=_lr, default=None, help="the planner's peak learning rate (default: the preset's)")
+    q.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
+                   help="train the planner under bfloat16 autocast where the device supports it (default: on for "
+                        "the paper preset and the state variant, off otherwise)")
     q.add_argument("--grid", type=_positive, default=None, help="the planner's n×n spatial tokens per view and "
                                                                  "modality (default: the preset's, cpu 4, paper 8)")
     q.add_argument("--keypoints", type=_positive, default=None,

@@ -1303,6 +1303,7 @@ def test_planner_presets():
     assert (paper.image_size, paper.grid, paper.width, paper.layers, paper.num_train_steps) == (128, 8, 128, 7, 100)
     assert (cpu.views, cpu.n_obs_steps, cpu.horizon, cpu.n_action_steps, cpu.action_dim) == (2, 2, 16, 12, 7)
     assert cpu.proprio_dim == 17 and cpu.ema_power == 0.75 and cpu.ema_max == 0.9999
+    assert paper.bf16 and not cpu.bf16 and "bf16" not in paper.arch()   # a training choice: weights load either way
     with pytest.raises(ValueError, match="unknown PlannerConfig field"):
         planner.PlannerConfig.cpu(widht=3)
     with pytest.raises(ValueError, match="at least one"):
@@ -1438,15 +1439,17 @@ def _planner_toy_data(n, g, horizon=8, action_dim=2, via="tracks"):
     return obs, actions, cond, modes
 
 
-@pytest.mark.parametrize("via", ["tracks", "text", "state"])
-def test_planner_learns_conditional_and_bimodal_chunks(via):
+@pytest.mark.parametrize("via,bf16", [("tracks", False), ("text", False), ("state", False), ("state", True)])
+def test_planner_learns_conditional_and_bimodal_chunks(via, bf16):
+    if bf16 and not planner.bf16_supported():
+        pytest.skip("this CPU has no bf16 matrix units (bf16 training falls back to float32)")
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
     cfg = planner.PlannerConfig.cpu(views=1, use_rgb=False, use_depth=False, use_layout=False,
                                     use_tracks=via != "state", n_points=4, horizon=8, n_action_steps=4, action_dim=2,
                                     proprio_dim=0, width=64, heads=4, layers=1, mlp_ratio=2, down_dims=(32, 64),
                                     step_embed_dim=32, lr=3e-3, warmup=20, text_dim=16 if via == "text" else 0,
-                                    state_dim=12 if via == "state" else 0)
+                                    state_dim=12 if via == "state" else 0, bf16=bf16)
     model = planner.DAP(cfg)
     obs, actions, _, _ = _planner_toy_data(2048, g, via=via)
     model.set_normalizer(actions, text=obs["text"][:, 0] if via == "text" else None,
@@ -1475,6 +1478,29 @@ def test_planner_learns_conditional_and_bimodal_chunks(via):
     assert (nearest < 0.5 * nearest_wrong).float().mean() > 0.6, (nearest, nearest_wrong)
     hit = right[cond == 2].argmin(dim=1)
     assert (hit == 0).float().mean() > 0.2 and (hit == 1).float().mean() > 0.2, hit
+
+
+def test_planner_bf16_training_step_autocasts_the_forward_and_keeps_float32_weights():
+    if not planner.bf16_supported():
+        pytest.skip("this CPU has no bf16 matrix units")
+    g = torch.Generator().manual_seed(0)
+    obs, actions, _, _ = _planner_toy_data(64, g, via="tracks")
+    losses, dtypes = {}, {}
+    for bf16 in (False, True):
+        torch.manual_seed(0)
+        cfg = planner.PlannerConfig.cpu(views=1, use_rgb=False, use_depth=False, use_layout=False, n_points=4,
+                                        horizon=8, n_action_steps=4, action_dim=2, proprio_dim=0, text_dim=0,
+                                        down_dims=(32, 64), bf16=bf16)
+        model = planner.DAP(cfg)
+        model.set_normalizer(actions)
+        seen = set()
+        model.unet.final.register_forward_hook(lambda m, i, o: seen.add(o.dtype))
+        opt, sched = planner.make_optimizer(model, total_steps=10)
+        torch.manual_seed(1)
+        losses[bf16] = planner.train_step(model, None, opt, sched, obs, actions)
+        dtypes[bf16] = seen | {p.dtype for p in model.parameters()} | {p.grad.dtype for p in model.parameters()}
+    assert dtypes == {False: {torch.float32}, True: {torch.bfloat16, torch.float32}}
+    assert losses[True] != losses[False] and abs(losses[True] - losses[False]) < 0.05 * losses[False], losses
 
 
 # ------------------------------------------------------------------------------------------------------- bad input
@@ -2212,9 +2238,9 @@ def test_ssi_resumed_planner_matches_an_uninterrupted_one_bit_for_bit(_ssi_tiny_
     assert same(straight, resumed)
 
 
-def test_ssi_train_unet_grid_keypoints_and_lr_flags_are_stored_with_the_run_and_rebuilt(_ssi_tiny_run):
+def test_ssi_train_unet_grid_keypoints_lr_and_bf16_flags_are_stored_with_the_run_and_rebuilt(_ssi_tiny_run):
     r = _cli(["train", *TINY, "--variant", "dp", "--steps", "5", "--unet", "16-32", "--grid", "8", "--shift", "0",
-              "--lr", "3e-3", "--keypoints", "4", "--out", "runs/tiny-u"], _ssi_tiny_run)
+              "--lr", "3e-3", "--keypoints", "4", "--bf16", "--out", "runs/tiny-u"], _ssi_tiny_run)
     assert r.returncode == 0, r.stderr[-3000:]
     run = str(_ssi_tiny_run / "runs" / "tiny-u")
     tc, cfgs = ssi.load_config(run)
@@ -2225,6 +2251,10 @@ def test_ssi_train_unet_grid_keypoints_and_lr_flags_are_stored_with_the_run_and_
     assert len(model.unet.down) == 2
     assert ssi.unet_name(model.cfg.down_dims) == "16-32" != ssi.default_setting("goal", "dp")["unet"]
     assert model.cfg.keypoints == 4 and len(model.keypoint_heads) == 1   # dp: RGB only
+    # bf16 autocast by default only where the step is mostly matrix products: the paper preset, the state planner
+    assert cfgs["planner"].bf16 and not ssi.module_configs(ssi.TrainConfig(variant="dp"))["planner"].bf16
+    assert ssi.module_configs(ssi.TrainConfig(variant="state"))["planner"].bf16
+    assert ssi.module_configs(ssi.TrainConfig(variant="dp", preset="paper"))["planner"].bf16
     setting = ssi.result_setting(tc, cfgs["planner"])   # what its eval records: a row of its own
     assert setting["lr"] == 3e-3 and ssi.setting_tags(setting)["lr"] == "lr 0.003"
     assert ssi.setting_tags(setting)["keypoints"] == "4 keypoints"
