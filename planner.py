@@ -23,6 +23,7 @@ Public API
     ConditionalUnet1D(action_dim, cond_dim, down_dims, kernel_size, step_embed_dim): forward(x, t, cond) -> eps;
         films(t, cond) + denoise(x, films) split it for samplers (FiLM depends on t and the condition only)
     EMA(model), make_optimizer(model, total_steps) -> (AdamW, LambdaLR), train_step(model, ema, opt, sched, obs, actions)
+        (under bf16 autocast with cfg.bf16 where bf16_supported(device))
     Policy(model, num_steps=16, method="ddpm", generator=None): reset(), act(obs_step) -> (7,) action, or
         (B, 7) for B envs stepped in lockstep (keep(rows) drops those that ended)
     bench(cfg, batch=64, repeats=5) -> dict(params, train_samples_per_s, chunk_ms_ddim16, chunk_ms_ddpm100, threads)
@@ -106,8 +107,8 @@ class PlannerConfig:
     @classmethod
     def paper(cls, **overrides) -> "PlannerConfig":
         """The paper's shape: 128² inputs, 8×8×128 grids, 7-layer transformer, 64 points per view, 100 DDPM steps;
-        trained under bf16 autocast, which about halves its step on a CPU with bf16 units (the cpu preset's small
-        products gain too little beside the casts)."""
+        trained under bf16 autocast, ~1.5× faster a step on a CPU with bf16 units (the cpu preset's small products
+        gain too little beside the casts)."""
         return cls._make(dict(bf16=True), overrides)
 
     @classmethod
