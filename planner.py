@@ -101,6 +101,8 @@ class PlannerConfig:
     warmup: int = 500
     ema_power: float = 0.75
     ema_max: float = 0.9999
+    obs_min_span: float = 0.2            # the normaliser scales a proprio or state dimension as if it spanned at
+                                         # least this over the training set (set_normalizer)
     bf16: bool = False                   # train under bfloat16 autocast where the device has bf16 matrix units
                                          # (bf16_supported); elsewhere, and always when sampling, float32
 
@@ -166,7 +168,8 @@ class PlannerConfig:
 
     def arch(self) -> dict:
         """The fields that shape the weights (what a state_dict must agree on)."""
-        train_only = {"n_action_steps", "lr", "betas", "weight_decay", "warmup", "ema_power", "ema_max", "bf16"}
+        train_only = {"n_action_steps", "lr", "betas", "weight_decay", "warmup", "ema_power", "ema_max", "bf16",
+                      "obs_min_span"}
         return {k: v for k, v in dataclasses.asdict(self).items() if k not in train_only}
 
 
@@ -514,7 +517,14 @@ class DAP(nn.Module):
     def set_normalizer(self, actions: torch.Tensor, proprio: torch.Tensor | None = None,
                        text: torch.Tensor | None = None, state: torch.Tensor | None = None) -> None:
         """Fit min-max -> [-1, 1] on all training actions (..., action_dim), proprio (..., proprio_dim),
-        instruction vectors (..., text_dim) and privileged states (..., state_dim)."""
+        instruction vectors (..., text_dim) and privileged states (..., state_dim).
+
+        A proprio or state dimension that spans less than cfg.obs_min_span is scaled as if it spanned that much.
+        Min-max alone blows a nearly constant dimension up: a standing can's cos(yaw) spans 2e-4 over the goal
+        suite's demonstrations, and scaled ×10⁴ it reads 2·10⁴ once the can tips in a rollout, where training saw
+        [-1, 1]. The floor bounds the gain (×10 at 0.2; metres and rotation entries alike), and a dimension keeps
+        its sign and order. Diffusion Policy's normaliser has only the 1e-4 guard below (README, the ceiling ladder,
+        measures the floor)."""
         pairs = [("action", actions, self.cfg.action_dim)]
         c = self.cfg
         for name, x, d in [("proprio", proprio, c.proprio_dim), ("text", text, c.text_dim),
@@ -529,6 +539,9 @@ class DAP(nn.Module):
             x = x.reshape(-1, d).float()
             lo, hi = x.min(0).values, x.max(0).values
             span = hi - lo
+            if name in ("proprio", "state"):
+                mid, span = (lo + hi) / 2, span.clamp(min=c.obs_min_span)
+                lo = mid - span / 2
             const = span < 1e-4            # a constant dimension is only centred, not blown up
             scale = torch.where(const, torch.ones_like(span), 2 / span.clamp(min=1e-4))
             offset = torch.where(const, -lo, -1 - lo * scale)

@@ -1065,8 +1065,10 @@ def parse_sampler(text: str) -> tuple[str, int]:
 
 class Outcome:
     """What one rollout did, to tell failures apart: which scene objects it lifted, and how far (xy) the tool was
-    from the task's object when the gripper was first told to close. Spatial rollouts of the 10,000-step planners
-    failed mostly by closing 2–6 cm off the right cube, not by taking the other one (README, Results)."""
+    from the task's object at the gripper close nearest it. Each time the command goes from open to closed counts,
+    so a task that first grasps a drawer's handle is measured at its grasp of the object, not of the handle.
+    Spatial rollouts of the 10,000-step planners failed mostly by closing 2–6 cm off the right cube, not by taking
+    the other one (README, Results)."""
 
     LIFT = 0.03         # m an object's centre must rise above its start to count as lifted
     CLOSE = 0.5         # a gripper command above this closes (the expert closes with +1)
@@ -1075,14 +1077,17 @@ class Outcome:
     def __init__(self, env):
         self.target = next((op[1] for op in env.task.plan if op[0] == "pick"), None)   # None: a task without a pick
         self.z0 = {k: float(p[2]) for k, p in env.object_positions().items()}
-        self.lifted, self.grasp_xy_cm = set(), None
+        self.lifted, self.grasp_xy_cm, self.closed = set(), None, False
 
     def observe(self, env, action: torch.Tensor) -> None:
         """Call with each action before env.step(action)."""
         pos = env.object_positions()
         self.lifted |= {k for k, p in pos.items() if float(p[2]) > self.z0[k] + self.LIFT}
-        if self.target and self.grasp_xy_cm is None and float(action[6]) > self.CLOSE:
-            self.grasp_xy_cm = 100 * float((env.proprio()[:2].double() - pos[self.target][:2]).norm())
+        closing = float(action[6]) > self.CLOSE
+        if self.target and closing and not self.closed:
+            cm = 100 * float((env.proprio()[:2].double() - pos[self.target][:2]).norm())
+            self.grasp_xy_cm = cm if self.grasp_xy_cm is None else min(self.grasp_xy_cm, cm)
+        self.closed = closing
 
     def kind(self, success: bool) -> str:
         if success:

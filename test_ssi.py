@@ -1584,6 +1584,19 @@ def test_planner_normalizer_maps_to_unit_range():
     assert torch.allclose(model.unnormalize_actions(n), a, atol=1e-6)
 
 
+def test_planner_normalizer_bounds_the_gain_of_narrow_observation_dimensions():
+    cfg = _planner_small(state_dim=3)
+    model = planner.DAP(cfg)
+    s = torch.stack([torch.rand(50) * 0.3, 1 - torch.rand(50) * 2e-4, torch.rand(50) * 0.02 + 0.5], -1)  # a can's cos(yaw)
+    model.set_normalizer(torch.rand(50, 7), torch.rand(50, cfg.proprio_dim), torch.rand(10, cfg.text_dim), s)
+    n = s * model.state_scale + model.state_offset
+    assert n[:, 0].min() == pytest.approx(-1, abs=1e-5) and n[:, 0].max() == pytest.approx(1, abs=1e-5)  # wide: min-max
+    assert model.state_scale[1:].tolist() == pytest.approx([2 / cfg.obs_min_span] * 2)   # narrow: the floor's gain
+    assert n[:, 1:].abs().max() < 0.2 and n[:, 1:].std(0).min() > 0   # centred, still ordered
+    tipped = torch.tensor([0.1, -1.0, 0.5]) * model.state_scale + model.state_offset   # cos(yaw) 1 -> -1
+    assert tipped.abs().max() <= 2 * 2 / cfg.obs_min_span + 1e-4
+
+
 def test_planner_ema_decay_schedule():
     model = planner.DAP(_planner_small())
     ema = planner.EMA(model, 0.75, 0.9999)
@@ -2338,18 +2351,26 @@ def test_ssi_relative_chunks_start_at_the_newest_observed_tool_position():
     assert fitted.shape == (n, pcfg.horizon, 7) and torch.allclose(fitted, rel)
 
 
-def test_ssi_outcome_tells_a_grasp_from_a_miss():
-    env = sim.make_env("spatial", 0, render=False)   # two red cubes: lifting the other one is its own kind
-    env.reset(seed=5)
-    expert = ssi.Outcome(env)
+def _expert_outcome(env, seed: int):
+    env.reset(seed=seed)
+    outcome = ssi.Outcome(env)
     while True:
         a = env.expert_action()
-        expert.observe(env, a)
+        outcome.observe(env, a)
         _, _, terminated, truncated, info = env.step(a)
         if terminated or truncated:
-            break
-    assert info["success"] and expert.kind(True) == "success"
+            return info["success"], outcome
+
+
+def test_ssi_outcome_tells_a_grasp_from_a_miss():
+    env = sim.make_env("spatial", 0, render=False)   # two red cubes: lifting the other one is its own kind
+    ok, expert = _expert_outcome(env, 5)
+    assert ok and expert.kind(True) == "success"
     assert expert.lifted == {"cube_t"} and expert.grasp_xy_cm < 0.5
+    # the expert first grasps the drawer's handle, 3 cm from the cube here: the grasp measured is the cube's
+    names = [t.name for t in sim.SUITES["goal"]]
+    ok, into = _expert_outcome(sim.make_env("goal", names.index("goal_red_cube_in_drawer"), render=False), 5)
+    assert ok and into.grasp_xy_cm < 0.5
     env.reset(seed=5)
     idle = ssi.Outcome(env)
     for _ in range(10):   # closes where it starts, above the table's middle
