@@ -101,8 +101,8 @@ class PlannerConfig:
     warmup: int = 500
     ema_power: float = 0.75
     ema_max: float = 0.9999
-    obs_min_span: float = 0.2            # the normaliser scales a proprio or state dimension as if it spanned at
-                                         # least this over the training set (set_normalizer)
+    obs_min_span: float = 0.0            # > 0: the normaliser scales a proprio or state dimension as if it spanned
+                                         # at least this over the training set (set_normalizer); 0: plain min-max
     bf16: bool = False                   # train under bfloat16 autocast where the device has bf16 matrix units
                                          # (bf16_supported); elsewhere, and always when sampling, float32
 
@@ -519,12 +519,12 @@ class DAP(nn.Module):
         """Fit min-max -> [-1, 1] on all training actions (..., action_dim), proprio (..., proprio_dim),
         instruction vectors (..., text_dim) and privileged states (..., state_dim).
 
-        A proprio or state dimension that spans less than cfg.obs_min_span is scaled as if it spanned that much.
-        Min-max alone blows a nearly constant dimension up: a standing can's cos(yaw) spans 2e-4 over the goal
+        With cfg.obs_min_span > 0, a proprio or state dimension that spans less is scaled as if it spanned that
+        much. Min-max alone blows a nearly constant dimension up: a standing can's cos(yaw) spans 2e-4 over the goal
         suite's demonstrations, and scaled ×10⁴ it reads 2·10⁴ once the can tips in a rollout, where training saw
         [-1, 1]. The floor bounds the gain (×10 at 0.2; metres and rotation entries alike), and a dimension keeps
-        its sign and order. Diffusion Policy's normaliser has only the 1e-4 guard below (README, the ceiling ladder,
-        measures the floor)."""
+        its sign and order. Diffusion Policy's normaliser has only the 1e-4 guard below, and so do the image
+        planners here: the floor helps the state planner, not dp (README, the ceiling ladder)."""
         pairs = [("action", actions, self.cfg.action_dim)]
         c = self.cfg
         for name, x, d in [("proprio", proprio, c.proprio_dim), ("text", text, c.text_dim),
@@ -539,7 +539,7 @@ class DAP(nn.Module):
             x = x.reshape(-1, d).float()
             lo, hi = x.min(0).values, x.max(0).values
             span = hi - lo
-            if name in ("proprio", "state"):
+            if name in ("proprio", "state") and c.obs_min_span:
                 mid, span = (lo + hi) / 2, span.clamp(min=c.obs_min_span)
                 lo = mid - span / 2
             const = span < 1e-4            # a constant dimension is only centred, not blown up

@@ -61,7 +61,7 @@ import sim
 VARIANT_INPUTS = {**planner.VARIANTS, "uniform": planner.VARIANTS["ssi"],
                   "oracle": {**planner.VARIANTS["ssi"], "depth_channels": 1},
                   "state": dict(use_rgb=False, use_depth=False, use_layout=False, use_tracks=False,
-                                state_dim=sim.STATE_DIM, bf16=True),
+                                state_dim=sim.STATE_DIM, bf16=True, obs_min_span=0.2),
                   "replay": planner.VARIANTS["dp"]}
 VARIANTS = tuple(VARIANT_INPUTS)
 PRESETS = ("cpu", "paper")

@@ -1585,10 +1585,15 @@ def test_planner_normalizer_maps_to_unit_range():
 
 
 def test_planner_normalizer_bounds_the_gain_of_narrow_observation_dimensions():
-    cfg = _planner_small(state_dim=3)
-    model = planner.DAP(cfg)
+    cfg = _planner_small(state_dim=3, obs_min_span=0.2)
     s = torch.stack([torch.rand(50) * 0.3, 1 - torch.rand(50) * 2e-4, torch.rand(50) * 0.02 + 0.5], -1)  # a can's cos(yaw)
-    model.set_normalizer(torch.rand(50, 7), torch.rand(50, cfg.proprio_dim), torch.rand(10, cfg.text_dim), s)
+    fit = (torch.rand(50, 7), torch.rand(50, cfg.proprio_dim), torch.rand(10, cfg.text_dim), s)
+    plain = planner.DAP(_planner_small(state_dim=3))   # the image planners' default: plain min-max
+    plain.set_normalizer(*fit)
+    assert (s * plain.state_scale + plain.state_offset).abs().max() == pytest.approx(1, abs=1e-4)
+    assert plain.state_scale[1] > 1000
+    model = planner.DAP(cfg)
+    model.set_normalizer(*fit)
     n = s * model.state_scale + model.state_offset
     assert n[:, 0].min() == pytest.approx(-1, abs=1e-5) and n[:, 0].max() == pytest.approx(1, abs=1e-5)  # wide: min-max
     assert model.state_scale[1:].tolist() == pytest.approx([2 / cfg.obs_min_span] * 2)   # narrow: the floor's gain
@@ -2267,6 +2272,9 @@ def test_ssi_train_unet_grid_keypoints_lr_and_bf16_flags_are_stored_with_the_run
     # bf16 autocast by default only where the step is mostly matrix products: the paper preset, the state planner
     assert cfgs["planner"].bf16 and not ssi.module_configs(ssi.TrainConfig(variant="dp"))["planner"].bf16
     assert ssi.module_configs(ssi.TrainConfig(variant="state"))["planner"].bf16
+    # the normaliser's floor only for the state planner (its narrow object dimensions); image planners: plain min-max
+    assert ssi.module_configs(ssi.TrainConfig(variant="state"))["planner"].obs_min_span == 0.2
+    assert ssi.module_configs(ssi.TrainConfig(variant="dp"))["planner"].obs_min_span == 0
     assert ssi.module_configs(ssi.TrainConfig(variant="dp", preset="paper"))["planner"].bf16
     setting = ssi.result_setting(tc, cfgs["planner"])   # what its eval records: a row of its own
     assert setting["lr"] == 3e-3 and ssi.setting_tags(setting)["lr"] == "lr 0.003"
