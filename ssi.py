@@ -57,7 +57,9 @@ import sim
 # actions from that demonstration's own initial state (what the simulator's determinism allows), its planner config
 # unused. The state planner also trains under bf16 autocast (planner.train_step): without image CNNs its step is
 # the U-Net's matrix products, 1.27× faster in bf16 on this CPU at the same success (README); the cpu preset's image
-# variants gain only 6–13%, so they stay float32.
+# variants gain only 6–13%, so they stay float32. The state planner's normaliser floors each state and proprio
+# dimension's span at 0.2 (planner.DAP.set_normalizer), or an object's near-constant rotation entries are scaled ×10⁴;
+# the image planners keep plain min-max, which did better on dp (README).
 VARIANT_INPUTS = {**planner.VARIANTS, "uniform": planner.VARIANTS["ssi"],
                   "oracle": {**planner.VARIANTS["ssi"], "depth_channels": 1},
                   "state": dict(use_rgb=False, use_depth=False, use_layout=False, use_tracks=False,

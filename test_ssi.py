@@ -2376,8 +2376,7 @@ def test_ssi_outcome_tells_a_grasp_from_a_miss():
     assert ok and expert.kind(True) == "success"
     assert expert.lifted == {"cube_t"} and expert.grasp_xy_cm < 0.5
     # the expert first grasps the drawer's handle, 3 cm from the cube here: the grasp measured is the cube's
-    names = [t.name for t in sim.SUITES["goal"]]
-    ok, into = _expert_outcome(sim.make_env("goal", names.index("goal_red_cube_in_drawer"), render=False), 5)
+    ok, into = _expert_outcome(sim.make_env("goal", "goal_red_cube_in_drawer", render=False), 5)
     assert ok and into.grasp_xy_cm < 0.5
     env.reset(seed=5)
     idle = ssi.Outcome(env)
