@@ -1246,23 +1246,64 @@ def check_eval_suite(tc: TrainConfig, suite: str) -> None:
 
 
 def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sampler: str | None = None,
-             action_steps: int | None = None, batch: int | None = None, suite: str | None = None) -> dict:
+             action_steps: int | None = None, batch: int | None = None, suite: str | None = None,
+             workers: int | None = None) -> dict:
     """Rollouts of a trained run on `episodes` initial states per task no demonstration started from — on LIBERO its
     fixed initial states 0 … episodes−1 (ATM's protocol) — (for the replay rung: its first `episodes`
     demonstrations per task, each from its own initial state), `batch` of a task at a time in lockstep (the outcomes
     do not depend on it; default EVAL_BATCH, LIBERO_EVAL_BATCH on LIBERO). suite: a LIBERO-PRO perturbation of the
-    run's suite to evaluate on (check_eval_suite)."""
+    run's suite to evaluate on (check_eval_suite). workers: processes the tasks are spread over, each on one thread
+    (default: torch's thread count, so OMP_NUM_THREADS=1 evaluates in this process); a rollout's outcome does not
+    depend on which process runs it, and on CPU the simulator and the renderer use one core each."""
+    import torch.multiprocessing as mp
     from tqdm import tqdm
     tc, cfgs = load_config(run)
     if suite is not None:
         check_eval_suite(tc, suite)
         tc.suite = suite
-    batch = batch or (LIBERO_EVAL_BATCH if on_libero(tc.suite) else EVAL_BATCH)
     sampler = sampler or tc.sampler
     parse_sampler(sampler)
     pcfg = cfgs["planner"]
-    composer = composer_of(run, cfgs, tc, device)
     action_steps = action_steps or pcfg.n_action_steps
+    if tc.variant != "replay":
+        try:
+            planner.Policy(planner.DAP(pcfg), n_action_steps=action_steps)
+        except ValueError as e:
+            raise ValueError(f"--action-steps: {e}") from None
+    tasks = task_indices(tc.suite, tc.tasks)
+    workers = 1 if device.type != "cpu" else min(workers or torch.get_num_threads(), len(tasks))
+    job = functools.partial(evaluate_task, run, episodes=episodes, seed=seed, device=device, video=video,
+                            sampler=sampler, action_steps=action_steps, batch=batch, suite=tc.suite)
+    t0 = time.time()
+    bar = tqdm(total=len(tasks) * episodes, desc=f"eval {tc.suite}", unit="ep")
+    if workers > 1:
+        with mp.get_context("spawn").Pool(workers, initializer=torch.set_num_threads, initargs=(1,)) as pool:
+            parts = []
+            for part in pool.imap(job, tasks):
+                parts.append(part)
+                bar.update(episodes)
+                bar.set_postfix(task=part["name"][:20], success=part["won"].count("1"))
+    else:
+        parts = [job(k, bar=bar) for k in tasks]
+    bar.close()
+    per_task = {p["name"]: p["won"].count("1") / len(p["won"]) for p in parts}
+    return {"setting": result_setting(tc, pcfg, sampler, action_steps), "seed": tc.seed, "eval_seed": seed,
+            "episodes": len(parts[0]["won"]), "tasks": per_task, "outcomes": {p["name"]: p["kinds"] for p in parts},
+            "grasp_xy_cm_median": {p["name"]: p["grasp_cm"] for p in parts},
+            "rollouts": {p["name"]: p["won"] for p in parts}, "mean": sum(per_task.values()) / len(per_task),
+            "wall_s": round(time.time() - t0, 1), "control_steps": sum(p["steps"] for p in parts), "run": run,
+            "commit": git_commit(), "train_commit": _run_commit(run),
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
+def evaluate_task(run: str, k: int, episodes: int, seed: int, device, video: bool, sampler: str, action_steps: int,
+                  batch: int | None, suite: str, bar=None) -> dict:
+    """evaluate()'s rollouts of task k: its name, which rollouts won ('1'/'0' in episode order), their failure
+    kinds (Outcome.KINDS), the median grasp distance of won and failed ones, and the control steps taken."""
+    tc, cfgs = load_config(run)
+    tc.suite, pcfg = suite, cfgs["planner"]
+    batch = batch or (LIBERO_EVAL_BATCH if on_libero(suite) else EVAL_BATCH)
+    composer = composer_of(run, cfgs, tc, device)
     model = replays_of = None
     if tc.variant == "replay":
         replays_of = load_file(os.path.join(run, "replay.pt"), "replay")
@@ -1271,54 +1312,37 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
         model = planner.DAP(pcfg)
         model.load_state_dict(load_file(os.path.join(run, "planner.pt"), "planner weights"))
         model.to(device).eval()
-        try:
-            planner.Policy(model, n_action_steps=action_steps)
-        except ValueError as e:
-            raise ValueError(f"--action-steps: {e}") from None
     render = video or (model is not None and reads_images(pcfg))   # state and replay read no image
-    tasks = task_indices(tc.suite, tc.tasks)
-    per_task, outcomes, grasp_cm, wins_by_rollout, t0, total_steps = {}, {}, {}, {}, time.time(), 0
-    bar = tqdm(total=len(tasks) * episodes, desc=f"eval {tc.suite}", unit="ep")
-    for k in tasks:
-        name = suite_tasks(tc.suite)[k].name
-        envs = [env_module(tc.suite).make_env(tc.suite, k, robot=tc.robot, image_size=128, render=render)
-                for _ in range(min(batch, episodes))]
-        fixed = on_libero(tc.suite) and replays_of is None
-        if fixed and episodes > envs[0].n_init_states:
-            raise ValueError(f"--episodes {episodes}: {tc.suite} has {envs[0].n_init_states} initial states per task")
-        results = []
-        for first in range(0, episodes, len(envs)):
-            ids = list(range(first, min(first + len(envs), episodes)))
-            vids = [os.path.join(run, "videos", f"{name}-{i}.mp4") if video and i < 2 else None for i in ids]
-            if any(vids):
-                os.makedirs(os.path.join(run, "videos"), exist_ok=True)
-            if replays_of is not None:
-                results += replays(envs[:len(ids)], *zip(*(replays_of[name][i] for i in ids)), vids)
-            else:
-                results += rollouts(envs[:len(ids)], k, composer, model, tc, [eval_seed(k, i, seed) for i in ids],
-                                    device, vids, sampler, action_steps, ids if fixed else None)
+    name = suite_tasks(suite)[k].name
+    envs = [env_module(suite).make_env(suite, k, robot=tc.robot, image_size=128, render=render)
+            for _ in range(min(batch, episodes))]
+    fixed = on_libero(suite) and replays_of is None
+    if fixed and episodes > envs[0].n_init_states:
+        raise ValueError(f"--episodes {episodes}: {suite} has {envs[0].n_init_states} initial states per task")
+    results = []
+    for first in range(0, episodes, len(envs)):
+        ids = list(range(first, min(first + len(envs), episodes)))
+        vids = [os.path.join(run, "videos", f"{name}-{i}.mp4") if video and i < 2 else None for i in ids]
+        if any(vids):
+            os.makedirs(os.path.join(run, "videos"), exist_ok=True)
+        if replays_of is not None:
+            results += replays(envs[:len(ids)], *zip(*(replays_of[name][i] for i in ids)), vids)
+        else:
+            results += rollouts(envs[:len(ids)], k, composer, model, tc, [eval_seed(k, i, seed) for i in ids],
+                                device, vids, sampler, action_steps, ids if fixed else None)
+        if bar is not None:
             bar.update(len(ids))
             bar.set_postfix(task=name[:20], success=f"{sum(ok for ok, _, _ in results)}/{len(results)}")
-        for env in envs:
-            env.close()
-        won = "".join("1" if ok else "0" for ok, _, _ in results)
-        kinds, grasps = dict.fromkeys(Outcome.KINDS, 0), {"success": [], "failed": []}
-        for ok, n, outcome in results:
-            kinds[outcome.kind(ok)] += 1
-            if outcome.grasp_xy_cm is not None:
-                grasps["success" if ok else "failed"].append(outcome.grasp_xy_cm)
-            total_steps += n
-        per_task[name] = won.count("1") / episodes
-        outcomes[name] = kinds
-        wins_by_rollout[name] = won
-        grasp_cm[name] = {k: round(_median(v), 2) if v else None for k, v in grasps.items()}
-    bar.close()
-    mean = sum(per_task.values()) / len(per_task)
-    return {"setting": result_setting(tc, pcfg, sampler, action_steps), "seed": tc.seed, "eval_seed": seed,
-            "episodes": episodes, "tasks": per_task, "outcomes": outcomes, "grasp_xy_cm_median": grasp_cm, "rollouts": wins_by_rollout,
-            "mean": mean, "wall_s": round(time.time() - t0, 1), "control_steps": total_steps, "run": run,
-            "commit": git_commit(), "train_commit": _run_commit(run),
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    for env in envs:
+        env.close()
+    kinds, grasps = dict.fromkeys(Outcome.KINDS, 0), {"success": [], "failed": []}
+    for ok, _, outcome in results:
+        kinds[outcome.kind(ok)] += 1
+        if outcome.grasp_xy_cm is not None:
+            grasps["success" if ok else "failed"].append(outcome.grasp_xy_cm)
+    return {"name": name, "won": "".join("1" if ok else "0" for ok, _, _ in results), "kinds": kinds,
+            "grasp_cm": {g: round(_median(v), 2) if v else None for g, v in grasps.items()},
+            "steps": sum(n for _, n, _ in results)}
 
 
 # ===============================================================================================================
@@ -1990,7 +2014,7 @@ def cmd_eval(a) -> int:
     if not os.path.isdir(a.run):
         raise ValueError(f"--run {a.run}: no such run folder (runs are made by python ssi.py train)")
     result = evaluate(a.run, a.episodes, a.seed, torch.device(a.device), a.video, a.sampler, a.action_steps,
-                      a.batch, a.suite)
+                      a.batch, a.suite, a.workers)
     print(success_table(result))
     tc, cfgs = load_config(a.run)
     st, own = result["setting"], result_setting(tc, cfgs["planner"])
@@ -2771,6 +2795,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--batch", type=_positive, default=None,
                    help=f"rollouts of a task stepped in lockstep, one planner call for all (default {EVAL_BATCH}, "
                         f"on LIBERO {LIBERO_EVAL_BATCH}); the outcomes do not depend on it")
+    q.add_argument("--workers", type=_positive, default=None,
+                   help="processes the tasks are spread over, one thread each (default: torch's threads, "
+                        "OMP_NUM_THREADS); the outcomes do not depend on it")
     q.add_argument("--device", default="cpu")
     q.add_argument("--results", default="results", help="where the result JSON goes")
     q.add_argument("--suite", default=None, help="a LIBERO-PRO perturbation of a LIBERO run's suite, e.g. "

@@ -2118,11 +2118,13 @@ def test_ssi_show_draws_each_embodiments_frame_with_the_runs_ssi(_ssi_tiny_run):
     assert _one_line_error(r, "--robots ur6", "kinova") and not (_ssi_tiny_run / "x.png").exists()
 
 
-def test_ssi_eval_outcomes_do_not_depend_on_the_batch(_ssi_tiny_run):
-    """Rollouts stepped in lockstep, one planner call for all of them, end as they do one at a time: each draws
-    its diffusion noise and query points from its own generators."""
+def test_ssi_eval_outcomes_do_not_depend_on_the_batch_or_the_workers(_ssi_tiny_run):
+    """Rollouts stepped in lockstep, one planner call for all of them, end as they do one at a time, and the tasks
+    spread over two processes as in this one: each rollout draws its diffusion noise and query points from its own
+    generators."""
     run = str(_ssi_tiny_run / "runs" / "tiny")
-    one, two = (ssi.evaluate(run, 2, 5, torch.device("cpu"), batch=b) for b in (1, 2))
+    one, two = (ssi.evaluate(run, 2, 5, torch.device("cpu"), batch=b, workers=b) for b in (1, 2))
+    assert list(one["rollouts"]) == list(two["rollouts"]) == [t.name for t in ssi.suite_tasks("goal")[:2]]
     assert one["rollouts"] == two["rollouts"] and one["control_steps"] == two["control_steps"]
     assert one["grasp_xy_cm_median"] == two["grasp_xy_cm_median"]
 
