@@ -1257,34 +1257,34 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
     depend on which process runs it, and on CPU the simulator and the renderer use one core each."""
     import torch.multiprocessing as mp
     from tqdm import tqdm
-    tc, cfgs = load_config(run)
-    if suite is not None:
-        check_eval_suite(tc, suite)
-        tc.suite = suite
+    loaded = load_for_eval(run, suite, device)
+    tc, pcfg, _, model, replays_of = loaded
+    suite = tc.suite
+    if replays_of is not None:   # the replay rung has as many episodes per task as it recorded
+        episodes = min([episodes] + [len(v) for v in replays_of.values()])
     sampler = sampler or tc.sampler
     parse_sampler(sampler)
-    pcfg = cfgs["planner"]
     action_steps = action_steps or pcfg.n_action_steps
-    if tc.variant != "replay":
+    if model is not None:
         try:
-            planner.Policy(planner.DAP(pcfg), n_action_steps=action_steps)
+            planner.Policy(model, n_action_steps=action_steps)
         except ValueError as e:
             raise ValueError(f"--action-steps: {e}") from None
-    tasks = task_indices(tc.suite, tc.tasks)
+    tasks = task_indices(suite, tc.tasks)
     workers = 1 if device.type != "cpu" else min(workers or torch.get_num_threads(), len(tasks))
-    job = functools.partial(evaluate_task, run, episodes=episodes, seed=seed, device=device, video=video,
-                            sampler=sampler, action_steps=action_steps, batch=batch, suite=tc.suite)
+    kw = dict(run=run, episodes=episodes, seed=seed, device=device, video=video, sampler=sampler,
+              action_steps=action_steps, batch=batch)
     t0 = time.time()
     bar = tqdm(total=len(tasks) * episodes, desc=f"eval {tc.suite}", unit="ep")
     if workers > 1:
-        with mp.get_context("spawn").Pool(workers, initializer=torch.set_num_threads, initargs=(1,)) as pool:
+        with mp.get_context("spawn").Pool(workers, initializer=_eval_worker_init, initargs=(run, suite, device)) as pool:
             parts = []
-            for part in pool.imap(job, tasks):
+            for part in pool.imap(functools.partial(_eval_worker_task, **kw), tasks):
                 parts.append(part)
                 bar.update(episodes)
                 bar.set_postfix(task=part["name"][:20], success=part["won"].count("1"))
     else:
-        parts = [job(k, bar=bar) for k in tasks]
+        parts = [evaluate_task(loaded, k, bar=bar, **kw) for k in tasks]
     bar.close()
     per_task = {p["name"]: p["won"].count("1") / len(p["won"]) for p in parts}
     return {"setting": result_setting(tc, pcfg, sampler, action_steps), "seed": tc.seed, "eval_seed": seed,
@@ -1296,22 +1296,47 @@ def evaluate(run: str, episodes: int, seed: int, device, video: bool = False, sa
             "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
-def evaluate_task(run: str, k: int, episodes: int, seed: int, device, video: bool, sampler: str, action_steps: int,
-                  batch: int | None, suite: str, bar=None) -> dict:
-    """evaluate()'s rollouts of task k: its name, which rollouts won ('1'/'0' in episode order), their failure
-    kinds (Outcome.KINDS), the median grasp distance of won and failed ones, and the control steps taken."""
+def load_for_eval(run: str, suite: str | None, device) -> tuple:
+    """What evaluating a run on `suite` (None: its own; else a LIBERO-PRO perturbation of it, check_eval_suite)
+    reads once: (its TrainConfig with that suite, its planner config, what builds its SSI (composer_of), its planner
+    in eval mode, or None for the replay rung, and the replay rung's recorded actions, or None)."""
     tc, cfgs = load_config(run)
-    tc.suite, pcfg = suite, cfgs["planner"]
-    batch = batch or (LIBERO_EVAL_BATCH if on_libero(suite) else EVAL_BATCH)
+    if suite is not None:
+        check_eval_suite(tc, suite)
+        tc.suite = suite
+    pcfg = cfgs["planner"]
     composer = composer_of(run, cfgs, tc, device)
     model = replays_of = None
     if tc.variant == "replay":
         replays_of = load_file(os.path.join(run, "replay.pt"), "replay")
-        episodes = min([episodes] + [len(v) for v in replays_of.values()])
     else:
         model = planner.DAP(pcfg)
         model.load_state_dict(load_file(os.path.join(run, "planner.pt"), "planner weights"))
         model.to(device).eval()
+    return tc, pcfg, composer, model, replays_of
+
+
+_EVAL_RUN = None   # an eval worker process's load_for_eval(), loaded once by _eval_worker_init
+
+
+def _eval_worker_init(run: str, suite: str | None, device) -> None:
+    global _EVAL_RUN
+    torch.set_num_threads(1)
+    _EVAL_RUN = load_for_eval(run, suite, device)
+
+
+def _eval_worker_task(k: int, **kw) -> dict:
+    return evaluate_task(_EVAL_RUN, k, **kw)
+
+
+def evaluate_task(loaded: tuple, k: int, run: str, episodes: int, seed: int, device, video: bool, sampler: str,
+                  action_steps: int, batch: int | None, bar=None) -> dict:
+    """evaluate()'s rollouts of task k of the run at `run` (loaded: its load_for_eval; videos go into the run): the
+    task's name, which rollouts won ('1'/'0' in episode order), their failure kinds (Outcome.KINDS), the median grasp
+    distance of won and failed ones, and the control steps taken."""
+    tc, pcfg, composer, model, replays_of = loaded
+    suite = tc.suite
+    batch = batch or (LIBERO_EVAL_BATCH if on_libero(suite) else EVAL_BATCH)
     render = video or (model is not None and reads_images(pcfg))   # state and replay read no image
     name = suite_tasks(suite)[k].name
     envs = [env_module(suite).make_env(suite, k, robot=tc.robot, image_size=128, render=render)
