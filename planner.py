@@ -17,7 +17,8 @@ Two halves:
 Public API
     PlannerConfig.paper(**overrides) / PlannerConfig.cpu(**overrides); VARIANTS (switch sets for the experiments)
     SpatialSoftmax(cin, k): (N, cin, S, S) -> (N, k, 2) expected keypoint coordinates in [-1, 1]; Mish()
-    DAP(cfg): set_normalizer(actions, proprio, text), encode(obs) -> s_t, compute_loss(obs, actions) -> loss,
+    DAP(cfg): set_normalizer(actions, proprio, text, state), fit_state_to_starts(start (E, state_dim), dims),
+              encode(obs) -> s_t, compute_loss(obs, actions) -> loss,
               predict_action(obs, num_steps=16, method="ddpm", generator=None) -> (B, H, 7) in real units
     NoiseScheduler(num_train_steps=100): alphas_cumprod, add_noise(x0, noise, t), sample(eps_fn, x_T, num_steps, ...)
     ConditionalUnet1D(action_dim, cond_dim, down_dims, kernel_size, step_embed_dim): forward(x, t, cond) -> eps;
@@ -103,6 +104,8 @@ class PlannerConfig:
     ema_max: float = 0.9999
     obs_min_span: float = 0.0            # > 0: the normaliser scales a proprio or state dimension as if it spanned
                                          # at least this over the training set (set_normalizer); 0: plain min-max
+    start_span: float = 0.0              # > 0: the state's object positions are scaled by their spread over the
+                                         # episodes' first states, floored at this many metres (fit_state_to_starts)
     bf16: bool = False                   # train under bfloat16 autocast where the device has bf16 matrix units
                                          # (bf16_supported); elsewhere, and always when sampling, float32
 
@@ -547,6 +550,27 @@ class DAP(nn.Module):
             offset = torch.where(const, -lo, -1 - lo * scale)
             getattr(self, f"{name}_scale").copy_(scale)
             getattr(self, f"{name}_offset").copy_(offset)
+
+    @torch.no_grad()
+    def fit_state_to_starts(self, start: torch.Tensor, dims: list[int]) -> None:
+        """Refit the state dimensions `dims` (object positions) on the episodes' first states start (E, state_dim):
+        min-max over their spread there, floored at cfg.start_span, instead of over every training step.
+
+        From 10 demonstrations a planner reproduces its demonstrations rather than interpolating between them: on
+        held-out scenes its grasp ignores where the object stands. Fitted on every step, a position spans the ~30 cm
+        its object travels, so the ±1.5 cm that tells one start configuration from another is a tenth of the
+        input's range or less; fitted on the starts it spans [-1, 1] (README, the ceiling ladder). A carried object
+        then reads outside [-1, 1], as it did in training."""
+        if not self.cfg.start_span:
+            raise ValueError("fit_state_to_starts: cfg.start_span is 0 (the positions keep set_normalizer's fit)")
+        if start.dim() != 2 or start.shape[-1] != self.cfg.state_dim or not start.is_floating_point():
+            raise ValueError(f"fit_state_to_starts: start expected (E, {self.cfg.state_dim}) float, "
+                             f"got {tuple(start.shape)} {start.dtype}")
+        x = start[:, dims].float()
+        lo, hi = x.min(0).values, x.max(0).values
+        span = (hi - lo).clamp(min=self.cfg.start_span)
+        self.state_scale[dims] = 2 / span
+        self.state_offset[dims] = -(lo + hi) / span
 
     def normalize_actions(self, a: torch.Tensor) -> torch.Tensor:
         return a * self.action_scale + self.action_offset

@@ -937,6 +937,9 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
     torch.manual_seed(tc.seed)                       # identical initial weights on every rank
     model = planner.DAP(pcfg).to(device)
     model.set_normalizer(training_actions(cache, pcfg, tc), cache["proprio"], cache["text"], cache.get("state"))
+    if pcfg.start_span:   # the state's object positions scaled by their spread over the start configurations
+        objects = env_module(tc.suite).STATE_OBJECTS   # each object's 9 entries open with its position
+        model.fit_state_to_starts(cache["state"][cache["start"]], [9 * i + d for i in range(objects) for d in range(3)])
     ema = planner.EMA(model, pcfg.ema_power, pcfg.ema_max)
     opt, sched = planner.make_optimizer(model, tc.steps)
     ckpt = os.path.join(run, "checkpoint.pt")
@@ -1896,8 +1899,11 @@ def train_config(a) -> tuple[TrainConfig, dict]:
         raise ValueError(f"--variant oracle reads exact tracks of the scripted expert's next steps from any state "
                          f"(env.expert_tracks), which libero_env does not offer; valid on LIBERO suites: "
                          f"{', '.join(v for v in VARIANTS if v != 'oracle')}")
-    chosen = {k: v for k, v in (("down_dims", a.unet), ("grid", a.grid), ("keypoints", a.keypoints), ("lr", a.lr))
-              if v}
+    if a.start_span and tc.variant != "state":
+        raise ValueError(f"--start-span {a.start_span:g} scales the privileged state, which --variant {tc.variant} "
+                         f"does not read; valid only with --variant state")
+    chosen = {k: v for k, v in (("down_dims", a.unet), ("grid", a.grid), ("keypoints", a.keypoints), ("lr", a.lr),
+                                ("start_span", a.start_span)) if v is not None}
     if a.bf16 is not None:
         chosen["bf16"] = a.bf16
     if chosen:
@@ -2075,7 +2081,7 @@ def eval_info(result: dict) -> dict:
 # may be stopped and resumed at any cell, and every cell says how many training seeds and rollouts it holds.
 
 SETTING = ("suite", "variant", "robot", "tasks", "demos", "steps", "batch", "lr", "preset", "actions", "unet",
-           "grid", "keypoints", "shift", "state_shift", "sampler", "action_steps",
+           "grid", "keypoints", "shift", "state_shift", "start_span", "sampler", "action_steps",
            "perception")   # a row's tags read in this order
 
 
@@ -2104,7 +2110,7 @@ def result_setting(tc: TrainConfig, pcfg, sampler: str | None = None, action_ste
     st = {"suite": tc.suite, "variant": tc.variant, "robot": tc.robot, "tasks": len(task_indices(tc.suite, tc.tasks)),
           "demos": tc.demos, "steps": tc.steps, "batch": tc.batch, "lr": pcfg.lr, "preset": tc.preset,
           "actions": tc.actions, "unet": unet_name(pcfg.down_dims), "grid": pcfg.grid, "keypoints": pcfg.keypoints,
-          "shift": tc.shift, "state_shift": tc.state_shift,
+          "shift": tc.shift, "state_shift": tc.state_shift, "start_span": pcfg.start_span,
           "sampler": sampler or tc.sampler, "action_steps": action_steps or pcfg.n_action_steps,
           "perception": perception_name(tc)}
     return {k: st[k] for k in SETTING}
@@ -2144,16 +2150,18 @@ def setting_tags(setting: dict) -> dict[str, str]:
     {'steps': '10000 steps', 'grid': '8×8 grid'}."""
     default = default_setting(setting["suite"], setting["variant"], setting["preset"])
     name = {**TAG_NAMES, "shift": lambda v: f"{128 * v:g} px image shift",
-            "state_shift": lambda v: f"±{100 * v:g} cm state shift", "perception": lambda v: f"{v} perception"}
-    unread = UNREAD.get(setting["variant"], ("state_shift",))
+            "state_shift": lambda v: f"±{100 * v:g} cm state shift",
+            "start_span": lambda v: f"positions over the starts (≥ {100 * v:g} cm)",
+            "perception": lambda v: f"{v} perception"}
+    unread = UNREAD.get(setting["variant"], ("state_shift", "start_span"))
     return {k: (name[k](v) if callable(name[k]) else name[k].format(v)) for k, v in setting.items()
             if k not in ("suite", "variant", *unread) and v != default[k]}
 
 
 # what a variant never reads, so that it does not tag its rows: replay trains and samples nothing, state reads no
-# image, and only state reads the state shift
+# image, and only state reads the state shift and the start span
 UNREAD = {"replay": ("steps", "batch", "lr", "preset", "actions", "unet", "grid", "keypoints", "shift", "state_shift",
-                     "sampler", "action_steps"),
+                     "start_span", "sampler", "action_steps"),
           "state": ("shift",)}
 
 
@@ -2716,14 +2724,22 @@ def _sampler(s: str) -> str:
     return s
 
 
-def _shift_px(s: str) -> float:
+def _float_in(s: str, hi: float, what: str) -> float:
     try:
         v = float(s)
     except ValueError:
         v = -1.0
-    if not 0 <= v <= 32:
-        raise argparse.ArgumentTypeError(f"{s!r} is not a shift in pixels from 0 to 32")
+    if not 0 <= v <= hi:
+        raise argparse.ArgumentTypeError(f"{s!r} is not {what} from 0 to {hi:g}")
     return v
+
+
+def _shift_px(s: str) -> float:
+    return _float_in(s, 32, "a shift in pixels")
+
+
+def _metres(s: str) -> float:
+    return _float_in(s, 1, "a length in metres")
 
 
 def _nonneg(s: str) -> int:
@@ -2797,9 +2813,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--shift", type=_shift_px, default=None, metavar="PX",
                    help="the planner's random image shift in pixels at 128² (default 4; 0 = none), the same on RGB, "
                         "D, B and T")
-    q.add_argument("--state-shift", type=float, default=None, metavar="M",
+    q.add_argument("--state-shift", type=_metres, default=None, metavar="M",
                    help="the state variant's augmentation: objects and tool translated together by up to ±M metres "
                         "in x and y (default 0)")
+    q.add_argument("--start-span", type=_metres, default=None, metavar="M",
+                   help="the state variant's normaliser: object positions scaled by their spread over the episodes' "
+                        "first states, at least M metres (default 0: by their span over every training step)")
     q.add_argument("--curve-every", type=_positive, default=None,
                    help="every N planner steps, evaluate the EMA weights on a few fixed held-out initial states "
                         "and plot success.png in the run folder (default: off)")

@@ -1602,6 +1602,30 @@ def test_planner_normalizer_bounds_the_gain_of_narrow_observation_dimensions():
     assert tipped.abs().max() <= 2 * 2 / cfg.obs_min_span + 1e-4
 
 
+def test_planner_fit_state_to_starts_spreads_the_start_configurations_over_the_unit_range():
+    """The object positions refitted on the episodes' first states: their ±1.5 cm spread fills [-1, 1] where the
+    every-step fit, spanning the object's travel, leaves it a tenth of that; the floor bounds the gain of a
+    position that hardly varies between starts, and the other dimensions keep set_normalizer's fit."""
+    cfg = _planner_small(state_dim=4, obs_min_span=0.2, start_span=0.02)
+    g = torch.Generator().manual_seed(0)
+    start = torch.stack([0.4 + 0.03 * torch.rand(10, generator=g), torch.full((10,), 0.1) + 1e-3 * torch.rand(
+        10, generator=g), torch.rand(10, generator=g), torch.rand(10, generator=g)], -1)
+    steps = torch.cat([start, start + torch.tensor([0.3, 0.0, 0.5, 0.5])])          # the object carried 30 cm
+    model = planner.DAP(cfg)
+    model.set_normalizer(torch.rand(20, 7), torch.rand(20, cfg.proprio_dim), torch.rand(20, cfg.text_dim), steps)
+    before = (model.state_scale.clone(), model.state_offset.clone())
+    assert (start[:, 0] * before[0][0] + before[1][0]).std() < 0.1
+    model.fit_state_to_starts(start, [0, 1])
+    n = start * model.state_scale + model.state_offset
+    assert n[:, 0].min() == pytest.approx(-1, abs=1e-5) and n[:, 0].max() == pytest.approx(1, abs=1e-5)
+    assert model.state_scale[1] == pytest.approx(2 / 0.02) and n[:, 1].abs().max() < 0.1   # floored, centred
+    assert torch.equal(model.state_scale[2:], before[0][2:]) and torch.equal(model.state_offset[2:], before[1][2:])
+    with pytest.raises(ValueError, match=r"start expected \(E, 4\)"):
+        model.fit_state_to_starts(start[:, :3], [0])
+    with pytest.raises(ValueError, match="start_span is 0"):
+        planner.DAP(_planner_small(state_dim=4)).fit_state_to_starts(start, [0])
+
+
 def test_planner_ema_decay_schedule():
     model = planner.DAP(_planner_small())
     ema = planner.EMA(model, 0.75, 0.9999)
@@ -1911,6 +1935,8 @@ def test_ssi_collect_gives_each_robot_layouts_of_its_own(tmp_path):
     (["train", "--grid", "3"], "grid 3"),
     (["train", "--shift", "-3"], "'-3'"),
     (["train", "--lr", "0"], "'0'"),
+    (["train", "--start-span", "-1"], "'-1'"),
+    (["train", "--start-span", "0.02"], "--variant state"),
     (["train", "--video-robots", "ur5,r2d2"], "'r2d2'"),
     (["train", "--video-robots", "ur5,ur5"], "'ur5,ur5'"),
 ])
@@ -2140,7 +2166,7 @@ def test_ssi_ladder_replay_and_state_rungs(_ssi_tiny_run):
     res = json.loads((_ssi_tiny_run / "runs" / "replay" / "eval-0.json").read_text())
     assert res["episodes"] == 2 and res["mean"] == 1.0, res["rollouts"]        # the 2 demonstrations per task
     r = _cli(["train", *TINY, "--variant", "state", "--steps", "20", "--curve-every", "10", "--curve-episodes", "1",
-              "--out", "runs/state"], _ssi_tiny_run)
+              "--start-span", "0.02", "--out", "runs/state"], _ssi_tiny_run)
     assert r.returncode == 0, r.stderr[-3000:]
     run = _ssi_tiny_run / "runs" / "state"
     assert not (run / "depth.pt").exists()                                     # no perception
@@ -2151,6 +2177,7 @@ def test_ssi_ladder_replay_and_state_rungs(_ssi_tiny_run):
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads((run / "eval-0.json").read_text())
     assert res["setting"]["variant"] == "state" and sum(sum(k.values()) for k in res["outcomes"].values()) == 2
+    assert res["setting"]["start_span"] == 0.02
 
 
 def test_ssi_ladder_oracle_rung(_ssi_tiny_run):
@@ -2514,6 +2541,9 @@ def test_ssi_result_files_are_named_by_their_whole_setting(tmp_path):
     assert ssi.setting_tags({**ssi.default_setting("goal", "replay"), "actions": "delta", "steps": 5}) == {}
     assert ssi.setting_tags({**ssi.default_setting("goal", "state"), "shift": 0.0, "state_shift": 0.03}) == {
         "state_shift": "±3 cm state shift"}
+    assert ssi.setting_tags({**ssi.default_setting("goal", "state"), "start_span": 0.02}) == {
+        "start_span": "positions over the starts (≥ 2 cm)"}
+    assert ssi.setting_tags({**ssi.default_setting("goal", "dp"), "start_span": 0.02}) == {}
     for st in (plain["setting"], long):   # what default_setting says is what a run on no flag records
         tc = ssi.TrainConfig(suite=st["suite"], variant=st["variant"])
         assert ssi.result_setting(tc, ssi.module_configs(tc)["planner"]) == st
