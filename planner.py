@@ -172,7 +172,7 @@ class PlannerConfig:
     def arch(self) -> dict:
         """The fields that shape the weights (what a state_dict must agree on)."""
         train_only = {"n_action_steps", "lr", "betas", "weight_decay", "warmup", "ema_power", "ema_max", "bf16",
-                      "obs_min_span"}
+                      "obs_min_span", "start_span"}   # the normaliser's fit travels in its buffers
         return {k: v for k, v in dataclasses.asdict(self).items() if k not in train_only}
 
 

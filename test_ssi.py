@@ -1569,8 +1569,8 @@ def test_planner_state_dict_roundtrip_and_foreign_refused():
         planner.DAP(_planner_small(use_rgb=False)).load_state_dict(sd)
     with pytest.raises(ValueError, match="not a planner.DAP state_dict"):
         model.load_state_dict({k: v for k, v in sd.items() if k != "_extra_state"})
-    # training-only fields may differ
-    planner.DAP(_planner_small(lr=1.0, n_action_steps=4)).load_state_dict(sd)
+    # training-only fields may differ (the normaliser's fit travels in its buffers)
+    planner.DAP(_planner_small(lr=1.0, n_action_steps=4, start_span=0.02)).load_state_dict(sd)
 
 
 def test_planner_normalizer_maps_to_unit_range():
