@@ -2553,9 +2553,13 @@ def cmd_bench(a) -> int:
         print(f"perception per 128² frame: depth {out['depth_ms']:.2f} ms, layout {out['layout_ms']:.2f} ms (one "
               f"phrase); motion {out['motion_ms']:.2f} ms for 2 views × 64 points")
     if a.eval:
-        out["eval_steps_per_s"] = eval_steps_per_s(cfgs, a.batch)
-        print(f"eval: {out['eval_steps_per_s']:.0f} control steps/s over 20 rollouts, {a.batch} in lockstep "
-              f"({out['eval_steps_per_s'] / out['sim_steps_per_s']:.2f}× the simulator's own)")
+        # the whole evaluation as `eval` runs it by default (one process per thread), and one process alone
+        out["eval_steps_per_s"] = eval_steps_per_s(a.batch, a.threads)
+        out["eval_steps_per_s_one_process"] = eval_steps_per_s(a.batch, 1) if a.threads > 1 else \
+            out["eval_steps_per_s"]
+        print(f"eval: {out['eval_steps_per_s']:.0f} control steps/s over 20 rollouts, {a.batch} in lockstep, in "
+              f"{a.threads} process(es) ({out['eval_steps_per_s'] / out['sim_steps_per_s']:.2f}× the simulator's "
+              f"own); one process: {out['eval_steps_per_s_one_process']:.0f}")
     if every:
         out["ssi_chunk_ms"] = chunk_ms(cfgs, a.threads)
         print(f"one plan end to end (perception of the newest frame, 2 views, + DDIM-16): "
@@ -2589,23 +2593,42 @@ def chunk_ms(cfgs: dict, threads: int, repeats: int = 20) -> float:
 
 
 @torch.no_grad()
-def eval_steps_per_s(cfgs: dict, batch: int, episodes: int = 20) -> float:
-    """Control steps per second of `episodes` rollouts of the default variant on spatial task 0, `batch` in lockstep:
-    the default planner and perception at random weights (their cost does not depend on them), the default
-    sampler, both cameras at 128²."""
+def eval_steps(task: int, batch: int, episodes: int) -> tuple[int, float]:
+    """(control steps, seconds) of `episodes` rollouts of the default variant on spatial task `task`, `batch` in
+    lockstep, on one thread: the default planner and perception at random weights (their cost does not depend on
+    them), the default sampler, both cameras at 128²."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     tc = TrainConfig()
+    cfgs = module_configs(tc)
+    torch.manual_seed(0)
     composer = PerceptionComposer(depth.DepthNet(cfgs["depth"]), layout.Localiser(cfgs["layout"]),
                                   motion.TrackTransformer(cfgs["motion"]), cfgs["planner"].n_points)
     model = planner.DAP(cfgs["planner"]).eval()
-    envs = [sim.make_env(tc.suite, 0, image_size=128) for _ in range(min(batch, episodes))]
+    envs = [sim.make_env(tc.suite, task, image_size=128) for _ in range(min(batch, episodes))]
     steps, t0 = 0, time.perf_counter()
     for first in range(0, episodes, len(envs)):
-        seeds = [eval_seed(0, i) for i in range(first, min(first + len(envs), episodes))]
-        steps += sum(n for _, n, _ in rollouts(envs[:len(seeds)], 0, composer, model, tc, seeds, "cpu"))
-    rate = steps / (time.perf_counter() - t0)
+        seeds = [eval_seed(task, i) for i in range(first, min(first + len(envs), episodes))]
+        steps += sum(n for _, n, _ in rollouts(envs[:len(seeds)], task, composer, model, tc, seeds, "cpu"))
+    seconds = time.perf_counter() - t0
     for env in envs:
         env.close()
-    return rate
+    torch.set_num_threads(threads)
+    return steps, seconds
+
+
+def eval_steps_per_s(batch: int, workers: int, episodes: int = 20) -> float:
+    """Control steps per second of an evaluation of `episodes` rollouts spread as `eval` spreads tasks: over
+    `workers` processes of one thread each, each rolling out its share on a task of its own (the seconds are each
+    process's own rollouts, not its start-up)."""
+    if workers == 1:
+        steps, seconds = eval_steps(0, batch, episodes)
+        return steps / seconds
+    import torch.multiprocessing as mp
+    shares = [episodes // workers + (w < episodes % workers) for w in range(workers)]
+    with mp.get_context("spawn").Pool(workers) as pool:
+        out = pool.starmap(eval_steps, [(w, batch, n) for w, n in enumerate(shares)])
+    return sum(s for s, _ in out) / max(t for _, t in out)
 
 
 def cmd_tracks(a) -> int:
@@ -2885,8 +2908,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--planner", action="store_true")
     q.add_argument("--perception", action="store_true")
     q.add_argument("--eval", action="store_true",
-                   help="control steps/s of a 20-rollout evaluation (the default planner, random weights) beside the "
-                        "simulator's own")
+                   help="control steps/s of a 20-rollout evaluation (the default planner, random weights) over "
+                        "--threads processes, as eval spreads tasks, and in one, beside the simulator's own")
     q.add_argument("--batch", type=_positive, default=EVAL_BATCH, help="--eval's rollouts in lockstep")
     q.add_argument("--threads", type=_positive, default=2)
 

@@ -1766,6 +1766,12 @@ def test_planner_bench_keys():
     assert r["threads"] == torch.get_num_threads()
 
 
+def test_bench_eval_spreads_its_rollouts_over_worker_processes():
+    steps, seconds = ssi.eval_steps(1, 1, 1)
+    assert steps == sim.make_env("spatial", 1, render=False).max_steps and seconds > 0   # random weights: the limit
+    assert ssi.eval_steps_per_s(1, 2, episodes=2) > 0
+
+
 def test_bench_json_names_the_machine_it_measured(capsys):
     n = torch.get_num_threads()
     try:
