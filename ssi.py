@@ -58,12 +58,13 @@ import sim
 # unused. The state planner also trains under bf16 autocast (planner.train_step): without image CNNs its step is
 # the U-Net's matrix products, 1.27× faster in bf16 on this CPU at the same success (README); the cpu preset's image
 # variants gain only 6–13%, so they stay float32. The state planner's normaliser floors each state and proprio
-# dimension's span at 0.2 (planner.DAP.set_normalizer), or an object's near-constant rotation entries are scaled ×10⁴;
-# the image planners keep plain min-max, which did better on dp (README).
+# dimension's span at 0.2 (planner.DAP.set_normalizer), or an object's near-constant rotation entries are scaled ×10⁴,
+# and scales object positions by their spread over the episodes' first states, at least 2 cm (DAP.fit_state_to_starts;
+# on goal its grasps follow the objects, README); the image planners keep plain min-max, which did better on dp.
 VARIANT_INPUTS = {**planner.VARIANTS, "uniform": planner.VARIANTS["ssi"],
                   "oracle": {**planner.VARIANTS["ssi"], "depth_channels": 1},
                   "state": dict(use_rgb=False, use_depth=False, use_layout=False, use_tracks=False,
-                                state_dim=sim.STATE_DIM, bf16=True, obs_min_span=0.2),
+                                state_dim=sim.STATE_DIM, bf16=True, obs_min_span=0.2, start_span=0.02),
                   "replay": planner.VARIANTS["dp"]}
 VARIANTS = tuple(VARIANT_INPUTS)
 PRESETS = ("cpu", "paper")
@@ -2151,7 +2152,8 @@ def setting_tags(setting: dict) -> dict[str, str]:
     default = default_setting(setting["suite"], setting["variant"], setting["preset"])
     name = {**TAG_NAMES, "shift": lambda v: f"{128 * v:g} px image shift",
             "state_shift": lambda v: f"±{100 * v:g} cm state shift",
-            "start_span": lambda v: f"positions over the starts (≥ {100 * v:g} cm)",
+            "start_span": lambda v: f"positions over the starts (≥ {100 * v:g} cm)" if v else
+            "positions over every step",
             "perception": lambda v: f"{v} perception"}
     unread = UNREAD.get(setting["variant"], ("state_shift", "start_span"))
     return {k: (name[k](v) if callable(name[k]) else name[k].format(v)) for k, v in setting.items()
@@ -2841,7 +2843,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "in x and y (default 0)")
     q.add_argument("--start-span", type=_metres, default=None, metavar="M",
                    help="the state variant's normaliser: object positions scaled by their spread over the episodes' "
-                        "first states, at least M metres (default 0: by their span over every training step)")
+                        "first states, at least M metres (default 0.02; 0: by their span over every training step)")
     q.add_argument("--curve-every", type=_positive, default=None,
                    help="every N planner steps, evaluate the EMA weights on a few fixed held-out initial states "
                         "and plot success.png in the run folder (default: off)")

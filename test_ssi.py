@@ -2172,7 +2172,7 @@ def test_ssi_ladder_replay_and_state_rungs(_ssi_tiny_run):
     res = json.loads((_ssi_tiny_run / "runs" / "replay" / "eval-0.json").read_text())
     assert res["episodes"] == 2 and res["mean"] == 1.0, res["rollouts"]        # the 2 demonstrations per task
     r = _cli(["train", *TINY, "--variant", "state", "--steps", "20", "--curve-every", "10", "--curve-episodes", "1",
-              "--start-span", "0.02", "--out", "runs/state"], _ssi_tiny_run)
+              "--out", "runs/state"], _ssi_tiny_run)
     assert r.returncode == 0, r.stderr[-3000:]
     run = _ssi_tiny_run / "runs" / "state"
     assert not (run / "depth.pt").exists()                                     # no perception
@@ -2183,7 +2183,7 @@ def test_ssi_ladder_replay_and_state_rungs(_ssi_tiny_run):
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads((run / "eval-0.json").read_text())
     assert res["setting"]["variant"] == "state" and sum(sum(k.values()) for k in res["outcomes"].values()) == 2
-    assert res["setting"]["start_span"] == 0.02
+    assert res["setting"]["start_span"] == 0.02                                # the state variant's default
 
 
 def test_ssi_ladder_oracle_rung(_ssi_tiny_run):
@@ -2547,8 +2547,10 @@ def test_ssi_result_files_are_named_by_their_whole_setting(tmp_path):
     assert ssi.setting_tags({**ssi.default_setting("goal", "replay"), "actions": "delta", "steps": 5}) == {}
     assert ssi.setting_tags({**ssi.default_setting("goal", "state"), "shift": 0.0, "state_shift": 0.03}) == {
         "state_shift": "±3 cm state shift"}
-    assert ssi.setting_tags({**ssi.default_setting("goal", "state"), "start_span": 0.02}) == {
-        "start_span": "positions over the starts (≥ 2 cm)"}
+    assert ssi.setting_tags({**ssi.default_setting("goal", "state"), "start_span": 0.05}) == {
+        "start_span": "positions over the starts (≥ 5 cm)"}
+    assert ssi.setting_tags({**ssi.default_setting("goal", "state"), "start_span": 0.0}) == {
+        "start_span": "positions over every step"}
     assert ssi.setting_tags({**ssi.default_setting("goal", "dp"), "start_span": 0.02}) == {}
     for st in (plain["setting"], long):   # what default_setting says is what a run on no flag records
         tc = ssi.TrainConfig(suite=st["suite"], variant=st["variant"])
