@@ -939,8 +939,8 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
     model = planner.DAP(pcfg).to(device)
     model.set_normalizer(training_actions(cache, pcfg, tc), cache["proprio"], cache["text"], cache.get("state"))
     if pcfg.start_span:   # the state's object positions scaled by their spread over the start configurations
-        objects = env_module(tc.suite).STATE_OBJECTS   # each object's 9 entries open with its position
-        model.fit_state_to_starts(cache["state"][cache["start"]], [9 * i + d for i in range(objects) for d in range(3)])
+        n = pcfg.state_dim // 9   # object slots of 9 numbers, each opening with its position (as translate_scene)
+        model.fit_state_to_starts(cache["state"][cache["start"]], [9 * i + d for i in range(n) for d in range(3)])
     ema = planner.EMA(model, pcfg.ema_power, pcfg.ema_max)
     opt, sched = planner.make_optimizer(model, tc.steps)
     ckpt = os.path.join(run, "checkpoint.pt")
