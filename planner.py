@@ -17,7 +17,7 @@ Two halves:
 Public API
     PlannerConfig.paper(**overrides) / PlannerConfig.cpu(**overrides); VARIANTS (switch sets for the experiments)
     SpatialSoftmax(cin, k): (N, cin, S, S) -> (N, k, 2) expected keypoint coordinates in [-1, 1]; Mish()
-    DAP(cfg): set_normalizer(actions, proprio, text, state), fit_state_to_starts(start (E, state_dim), dims),
+    DAP(cfg): set_normalizer(actions, proprio, text, state), fit_state_to_starts(start (E, state_dim), dims, task (E,)),
               encode(obs) -> s_t, compute_loss(obs, actions) -> loss,
               predict_action(obs, num_steps=16, method="ddpm", generator=None) -> (B, H, 7) in real units
     NoiseScheduler(num_train_steps=100): alphas_cumprod, add_noise(x0, noise, t), sample(eps_fn, x_T, num_steps, ...)
@@ -64,6 +64,9 @@ import torch.nn.functional as F
 
 
 # ----------------------------------------------------------------------------------------------------------- config
+START_FITS = ("task", "suite")   # where fit_state_to_starts measures the start spread
+
+
 @dataclasses.dataclass
 class PlannerConfig:
     views: int = 2
@@ -106,6 +109,8 @@ class PlannerConfig:
                                          # at least this over the training set (set_normalizer); 0: plain min-max
     start_span: float = 0.0              # > 0: the state's object positions are scaled by their spread over the
                                          # episodes' first states, floored at this many metres (fit_state_to_starts)
+    start_fit: str = "task"              # that spread: within each task's starts, averaged over tasks ("task"),
+                                         # or over all episodes' starts at once ("suite")
     bf16: bool = False                   # train under bfloat16 autocast where the device has bf16 matrix units
                                          # (bf16_supported); elsewhere, and always when sampling, float32
 
@@ -160,6 +165,7 @@ class PlannerConfig:
             (all(d % 8 == 0 for d in self.down_dims), f"down_dims {self.down_dims} must be multiples of 8 (GroupNorm(8))"),
             (self.n_obs_steps - 1 + self.n_action_steps <= self.horizon,
              f"n_obs_steps-1+n_action_steps = {self.n_obs_steps - 1 + self.n_action_steps} exceeds horizon {self.horizon}"),
+            (self.start_fit in START_FITS, f"start_fit {self.start_fit!r} must be one of {START_FITS}"),
         ]
         for size, name in [(self.image_size, "image_size"), (self.depth_size, "depth_size"),
                            (self.layout_size, "layout_size")]:
@@ -172,7 +178,7 @@ class PlannerConfig:
     def arch(self) -> dict:
         """The fields that shape the weights (what a state_dict must agree on)."""
         train_only = {"n_action_steps", "lr", "betas", "weight_decay", "warmup", "ema_power", "ema_max", "bf16",
-                      "obs_min_span", "start_span"}   # the normaliser's fit travels in its buffers
+                      "obs_min_span", "start_span", "start_fit"}   # the normaliser's fit travels in its buffers
         return {k: v for k, v in dataclasses.asdict(self).items() if k not in train_only}
 
 
@@ -552,23 +558,36 @@ class DAP(nn.Module):
             getattr(self, f"{name}_offset").copy_(offset)
 
     @torch.no_grad()
-    def fit_state_to_starts(self, start: torch.Tensor, dims: list[int]) -> None:
+    def fit_state_to_starts(self, start: torch.Tensor, dims: list[int], task: torch.Tensor | None = None) -> None:
         """Refit the state dimensions `dims` (object positions) on the episodes' first states start (E, state_dim):
-        min-max over their spread there, floored at cfg.start_span, instead of over every training step.
+        min-max over their spread there, floored at cfg.start_span, instead of over every training step. With
+        cfg.start_fit "task" the spread is that within one task's starts (task (E,): each episode's task index),
+        averaged over the tasks, and the range is centred on the middle of all starts; with "suite", the spread
+        over all of them (task unread).
 
         From 10 demonstrations a planner reproduces its demonstrations rather than interpolating between them: on
         held-out scenes its grasp ignores where the object stands. Fitted on every step, a position spans the ~30 cm
         its object travels, so the ±1.5 cm that tells one start configuration from another is a tenth of the
-        input's range or less; fitted on the starts it spans [-1, 1] (README, the ceiling ladder). A carried object
-        then reads outside [-1, 1], as it did in training."""
+        input's range or less; fitted on the starts it spans [-1, 1] (README, the ceiling ladder). Over a suite's
+        starts an object slot can stand 25–70 cm apart from one task to the next (tasks that lay their scenes out
+        differently), so it is the spread within a task that tells one start from another. A carried
+        object, or one standing where another task puts it, then reads outside [-1, 1], as it did in training."""
         if not self.cfg.start_span:
             raise ValueError("fit_state_to_starts: cfg.start_span is 0 (the positions keep set_normalizer's fit)")
         if start.dim() != 2 or start.shape[-1] != self.cfg.state_dim or not start.is_floating_point():
             raise ValueError(f"fit_state_to_starts: start expected (E, {self.cfg.state_dim}) float, "
                              f"got {tuple(start.shape)} {start.dtype}")
+        if self.cfg.start_fit == "task" and (task is None or task.shape != start.shape[:1]):
+            raise ValueError(f"fit_state_to_starts: start_fit 'task' needs task ({len(start)},), each episode's task, "
+                             f"got {None if task is None else tuple(task.shape)}")
         x = start[:, dims].float()
         lo, hi = x.min(0).values, x.max(0).values
-        span = (hi - lo).clamp(min=self.cfg.start_span)
+        if self.cfg.start_fit == "task":
+            groups = [x[task == t] for t in task.unique()]
+            spread = torch.stack([g.max(0).values - g.min(0).values for g in groups]).mean(0)
+        else:
+            spread = hi - lo
+        span = spread.clamp(min=self.cfg.start_span)
         self.state_scale[dims] = 2 / span
         self.state_offset[dims] = -(lo + hi) / span
 

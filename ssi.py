@@ -788,6 +788,7 @@ def build_ssi_cache(composer: PerceptionComposer | OracleComposer | None, files:
     cache = {key: torch.cat(v) for key, v in parts.items()}
     cache["length"] = torch.tensor(lengths)
     cache["start"] = torch.cumsum(cache["length"], 0) - cache["length"]
+    cache["task"] = torch.tensor([task for _, task in files])
     cache["image_size"] = ep["image_size"]
     return cache
 
@@ -940,7 +941,8 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
     model.set_normalizer(training_actions(cache, pcfg, tc), cache["proprio"], cache["text"], cache.get("state"))
     if pcfg.start_span:   # the state's object positions scaled by their spread over the start configurations
         n = pcfg.state_dim // 9   # object slots of 9 numbers, each opening with its position (as translate_scene)
-        model.fit_state_to_starts(cache["state"][cache["start"]], [9 * i + d for i in range(n) for d in range(3)])
+        model.fit_state_to_starts(cache["state"][cache["start"]], [9 * i + d for i in range(n) for d in range(3)],
+                                  cache["task"])
     ema = planner.EMA(model, pcfg.ema_power, pcfg.ema_max)
     opt, sched = planner.make_optimizer(model, tc.steps)
     ckpt = os.path.join(run, "checkpoint.pt")
@@ -1814,7 +1816,7 @@ def cmd_collect(a) -> int:
 # set and demonstration files (it never sees actions, so every planner variant and seed shares it) under
 # runs/_perception/, and copied into each run folder.
 
-CACHE_VERSION = 2   # a cache of another version is rebuilt, not misread
+CACHE_VERSION = 3   # a cache of another version is rebuilt, not misread
 PERCEPTION_FIELDS = ("suite", "robot", "preset", "videos", "video_robots", "held_out", "depth_steps", "layout_steps",
                      "motion_steps", "perception_batch", "frame_stride", "motion_stride", "motion_size", "text_backend")
 
@@ -1900,11 +1902,12 @@ def train_config(a) -> tuple[TrainConfig, dict]:
         raise ValueError(f"--variant oracle reads exact tracks of the scripted expert's next steps from any state "
                          f"(env.expert_tracks), which libero_env does not offer; valid on LIBERO suites: "
                          f"{', '.join(v for v in VARIANTS if v != 'oracle')}")
-    if a.start_span and tc.variant != "state":
-        raise ValueError(f"--start-span {a.start_span:g} scales the privileged state, which --variant {tc.variant} "
-                         f"does not read; valid only with --variant state")
+    for flag, v in (("--start-span", a.start_span), ("--start-fit", a.start_fit)):
+        if v and tc.variant != "state":
+            raise ValueError(f"{flag} {v} scales the privileged state, which --variant {tc.variant} "
+                             f"does not read; valid only with --variant state")
     chosen = {k: v for k, v in (("down_dims", a.unet), ("grid", a.grid), ("keypoints", a.keypoints), ("lr", a.lr),
-                                ("start_span", a.start_span)) if v is not None}
+                                ("start_span", a.start_span), ("start_fit", a.start_fit)) if v is not None}
     if a.bf16 is not None:
         chosen["bf16"] = a.bf16
     if chosen:
@@ -2082,8 +2085,8 @@ def eval_info(result: dict) -> dict:
 # may be stopped and resumed at any cell, and every cell says how many training seeds and rollouts it holds.
 
 SETTING = ("suite", "variant", "robot", "tasks", "demos", "steps", "batch", "lr", "preset", "actions", "unet",
-           "grid", "keypoints", "shift", "state_shift", "start_span", "sampler", "action_steps",
-           "perception")   # a row's tags read in this order
+           "grid", "keypoints", "shift", "state_shift", "start_span", "start_fit", "sampler",
+           "action_steps", "perception")   # a row's tags read in this order
 
 
 def unet_name(down_dims) -> str:
@@ -2112,6 +2115,7 @@ def result_setting(tc: TrainConfig, pcfg, sampler: str | None = None, action_ste
           "demos": tc.demos, "steps": tc.steps, "batch": tc.batch, "lr": pcfg.lr, "preset": tc.preset,
           "actions": tc.actions, "unet": unet_name(pcfg.down_dims), "grid": pcfg.grid, "keypoints": pcfg.keypoints,
           "shift": tc.shift, "state_shift": tc.state_shift, "start_span": pcfg.start_span,
+          "start_fit": pcfg.start_fit,
           "sampler": sampler or tc.sampler, "action_steps": action_steps or pcfg.n_action_steps,
           "perception": perception_name(tc)}
     return {k: st[k] for k in SETTING}
@@ -2154,16 +2158,19 @@ def setting_tags(setting: dict) -> dict[str, str]:
             "state_shift": lambda v: f"±{100 * v:g} cm state shift",
             "start_span": lambda v: f"positions over the starts (≥ {100 * v:g} cm)" if v else
             "positions over every step",
+            "start_fit": lambda v: f"start spread over the {v}",
             "perception": lambda v: f"{v} perception"}
-    unread = UNREAD.get(setting["variant"], ("state_shift", "start_span"))
+    unread = UNREAD.get(setting["variant"], ("state_shift", "start_span", "start_fit"))
+    if not setting["start_span"]:
+        unread += ("start_fit",)                 # positions over every step have no start spread
     return {k: (name[k](v) if callable(name[k]) else name[k].format(v)) for k, v in setting.items()
             if k not in ("suite", "variant", *unread) and v != default[k]}
 
 
 # what a variant never reads, so that it does not tag its rows: replay trains and samples nothing, state reads no
-# image, and only state reads the state shift and the start span
+# image, and only state reads the state shift and the start span and fit
 UNREAD = {"replay": ("steps", "batch", "lr", "preset", "actions", "unet", "grid", "keypoints", "shift", "state_shift",
-                     "start_span", "sampler", "action_steps"),
+                     "start_span", "start_fit", "sampler", "action_steps"),
           "state": ("shift",)}
 
 
@@ -2844,6 +2851,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--start-span", type=_metres, default=None, metavar="M",
                    help="the state variant's normaliser: object positions scaled by their spread over the episodes' "
                         "first states, at least M metres (default 0.02; 0: by their span over every training step)")
+    q.add_argument("--start-fit", default=None, choices=planner.START_FITS,
+                   help="that spread: within each task's first states, averaged over the tasks (default), or over "
+                        "all the suite's at once")
     q.add_argument("--curve-every", type=_positive, default=None,
                    help="every N planner steps, evaluate the EMA weights on a few fixed held-out initial states "
                         "and plot success.png in the run folder (default: off)")

@@ -1602,28 +1602,43 @@ def test_planner_normalizer_bounds_the_gain_of_narrow_observation_dimensions():
     assert tipped.abs().max() <= 2 * 2 / cfg.obs_min_span + 1e-4
 
 
-def test_planner_fit_state_to_starts_spreads_the_start_configurations_over_the_unit_range():
-    """The object positions refitted on the episodes' first states: their ±1.5 cm spread fills [-1, 1] where the
-    every-step fit, spanning the object's travel, leaves it a tenth of that; the floor bounds the gain of a
-    position that hardly varies between starts, and the other dimensions keep set_normalizer's fit."""
+def test_planner_fit_state_to_starts_spreads_each_tasks_start_configurations_over_the_unit_range():
+    """The object positions refitted on the episodes' first states: the ±1.5 cm spread within a task's starts
+    spans two units, as [-1, 1] does, where the every-step fit, spanning the object's travel, and the suite-wide fit,
+    spanning where each task puts the object, leave it a tenth of that; the floor bounds the gain of a position that
+    hardly varies between starts, and the other dimensions keep set_normalizer's fit."""
     cfg = _planner_small(state_dim=4, obs_min_span=0.2, start_span=0.02)
     g = torch.Generator().manual_seed(0)
-    start = torch.stack([0.4 + 0.03 * torch.rand(10, generator=g), torch.full((10,), 0.1) + 1e-3 * torch.rand(
-        10, generator=g), torch.rand(10, generator=g), torch.rand(10, generator=g)], -1)
+    task = torch.arange(20) // 10                                                 # two tasks, ten episodes each
+    start = torch.stack([0.4 + 0.2 * task + 0.03 * torch.rand(20, generator=g),    # the object 20 cm apart
+                         torch.full((20,), 0.1) + 1e-3 * torch.rand(20, generator=g),
+                         torch.rand(20, generator=g), torch.rand(20, generator=g)], -1)
     steps = torch.cat([start, start + torch.tensor([0.3, 0.0, 0.5, 0.5])])          # the object carried 30 cm
     model = planner.DAP(cfg)
-    model.set_normalizer(torch.rand(20, 7), torch.rand(20, cfg.proprio_dim), torch.rand(20, cfg.text_dim), steps)
+    model.set_normalizer(torch.rand(40, 7), torch.rand(40, cfg.proprio_dim), torch.rand(40, cfg.text_dim), steps)
     before = (model.state_scale.clone(), model.state_offset.clone())
-    assert (start[:, 0] * before[0][0] + before[1][0]).std() < 0.1
-    model.fit_state_to_starts(start, [0, 1])
+    assert (start[:10, 0] * before[0][0] + before[1][0]).std() < 0.1
+    model.fit_state_to_starts(start, [0, 1], task)
     n = start * model.state_scale + model.state_offset
-    assert n[:, 0].min() == pytest.approx(-1, abs=1e-5) and n[:, 0].max() == pytest.approx(1, abs=1e-5)
+    reach = torch.stack([n[task == t, 0].max() - n[task == t, 0].min() for t in (0, 1)])
+    assert reach.mean() == pytest.approx(2, abs=1e-4) and reach.min() > 1.5       # each task's spread: two units
+    assert n[:, 0].max() + n[:, 0].min() == pytest.approx(0, abs=1e-4)             # centred on all the starts
     assert model.state_scale[1] == pytest.approx(2 / 0.02) and n[:, 1].abs().max() < 0.1   # floored, centred
     assert torch.equal(model.state_scale[2:], before[0][2:]) and torch.equal(model.state_offset[2:], before[1][2:])
+    suite = planner.DAP(_planner_small(state_dim=4, obs_min_span=0.2, start_span=0.02, start_fit="suite"))
+    suite.set_normalizer(torch.rand(40, 7), torch.rand(40, cfg.proprio_dim), torch.rand(40, cfg.text_dim), steps)
+    suite.fit_state_to_starts(start, [0, 1])                                       # no task needed
+    m = start * suite.state_scale + suite.state_offset
+    assert m[:, 0].min() == pytest.approx(-1, abs=1e-5) and m[:, 0].max() == pytest.approx(1, abs=1e-5)
+    assert (m[:10, 0].max() - m[:10, 0].min()) < 0.4                               # one task's spread: a fifth
     with pytest.raises(ValueError, match=r"start expected \(E, 4\)"):
-        model.fit_state_to_starts(start[:, :3], [0])
+        model.fit_state_to_starts(start[:, :3], [0], task)
+    with pytest.raises(ValueError, match="needs task"):
+        model.fit_state_to_starts(start, [0])
     with pytest.raises(ValueError, match="start_span is 0"):
-        planner.DAP(_planner_small(state_dim=4)).fit_state_to_starts(start, [0])
+        planner.DAP(_planner_small(state_dim=4)).fit_state_to_starts(start, [0], task)
+    with pytest.raises(ValueError, match="start_fit 'box' must be one of"):
+        _planner_small(start_fit="box")
 
 
 def test_planner_ema_decay_schedule():
@@ -1943,6 +1958,8 @@ def test_ssi_collect_gives_each_robot_layouts_of_its_own(tmp_path):
     (["train", "--lr", "0"], "'0'"),
     (["train", "--start-span", "-1"], "'-1'"),
     (["train", "--start-span", "0.02"], "--variant state"),
+    (["train", "--start-fit", "suite"], "--variant state"),
+    (["train", "--variant", "state", "--start-fit", "box"], "'box'"),
     (["train", "--video-robots", "ur5,r2d2"], "'r2d2'"),
     (["train", "--video-robots", "ur5,ur5"], "'ur5,ur5'"),
 ])
@@ -2551,7 +2568,11 @@ def test_ssi_result_files_are_named_by_their_whole_setting(tmp_path):
         "start_span": "positions over the starts (≥ 5 cm)"}
     assert ssi.setting_tags({**ssi.default_setting("goal", "state"), "start_span": 0.0}) == {
         "start_span": "positions over every step"}
-    assert ssi.setting_tags({**ssi.default_setting("goal", "dp"), "start_span": 0.02}) == {}
+    assert ssi.setting_tags({**ssi.default_setting("goal", "state"), "start_fit": "suite"}) == {
+        "start_fit": "start spread over the suite"}
+    assert ssi.setting_tags({**ssi.default_setting("goal", "state"), "start_span": 0.0, "start_fit": "suite"}) == {
+        "start_span": "positions over every step"}                                # no start spread to measure
+    assert ssi.setting_tags({**ssi.default_setting("goal", "dp"), "start_span": 0.02, "start_fit": "suite"}) == {}
     for st in (plain["setting"], long):   # what default_setting says is what a run on no flag records
         tc = ssi.TrainConfig(suite=st["suite"], variant=st["variant"])
         assert ssi.result_setting(tc, ssi.module_configs(tc)["planner"]) == st
