@@ -1083,9 +1083,10 @@ class Env:
         o, c = self._objs[key], self._pos(key)
         w, x, y, z = self.data.xquat[self._body[key]].tolist()
         yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-        if o.kind == "bowl":  # grip the wall closest to the -y or +y side, fingers closing radially
+        if o.kind == "bowl":  # grip the wall segment facing +y, fingers closing radially. Not "+y or -y": opposite
+            # segments tie, and a tie broken by the yaw's last bits (a cube dropped in) is a side a planner cannot see
             best = min((k * math.pi / 4 + yaw for k in range(8)),
-                       key=lambda phi: abs(math.remainder(phi - math.pi / 2, math.pi)))
+                       key=lambda phi: abs(math.remainder(phi - math.pi / 2, 2 * math.pi)))
             g = c + torch.tensor([BOWL_R * math.cos(best), BOWL_R * math.sin(best), BOWL_H - 0.01],
                                  dtype=torch.float64)
             return math.remainder(best - math.pi / 2, math.pi), g, self._open_to(0.016)

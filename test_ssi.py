@@ -116,6 +116,23 @@ def test_sim_expert_arx5_and_other_arms():
         assert _sim_run_expert(sim.make_env(suite, i, robot, render=False), seed=7), (robot, suite, i)
 
 
+def test_sim_expert_grips_a_bowl_on_its_plus_y_wall_whatever_its_yaw():
+    """The bowl's opposite wall segments are equally near the y axis: a tie broken by the yaw's last bits (a cube
+    dropped in) made the grasp side a coin toss no planner could see (long's cube_bowl_bowl_plate: 4 of 10
+    demonstrations on the -y wall). The expert now takes the segment facing +y at every yaw."""
+    import math
+    import mujoco
+    env = sim.make_env("long", 5, "panda", render=False)
+    env.reset(seed=0)
+    adr = int(env.model.jnt_qposadr[env.model.body_jntadr[env._body["bowl"]]])
+    for yaw in (0.0, 1e-9, -1e-9, 0.3, -0.3, 0.39, -0.39, math.pi / 4, 2.0, -2.0, math.pi):
+        env.data.qpos[adr + 3:adr + 7] = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+        mujoco.mj_forward(env.model, env.data)
+        _, g, _ = env._grasp_yaw_point("bowl")
+        off = g[:2] - env._pos("bowl")[:2]
+        assert off[1] > 0.06 and abs(float(off[0])) < 0.03, (yaw, off)
+
+
 def test_sim_predicates_hand_placed():
     env = sim.make_env("goal", 1, "panda", render=False)
     env.reset(seed=0)
