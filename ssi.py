@@ -59,8 +59,9 @@ import sim
 # the U-Net's matrix products, 1.27× faster in bf16 on this CPU at the same success (README); the cpu preset's image
 # variants gain only 6–13%, so they stay float32. The state planner's normaliser floors each state and proprio
 # dimension's span at 0.2 (planner.DAP.set_normalizer), or an object's near-constant rotation entries are scaled ×10⁴,
-# and scales object positions by their spread over the episodes' first states, at least 2 cm (DAP.fit_state_to_starts;
-# on goal its grasps follow the objects, README); the image planners keep plain min-max, which did better on dp.
+# and scales object positions by their spread over one task's first states, averaged over the tasks, at least 2 cm
+# (DAP.fit_state_to_starts, PlannerConfig.start_fit; its grasps then follow the objects, README); the image planners
+# keep plain min-max, which did better on dp.
 VARIANT_INPUTS = {**planner.VARIANTS, "uniform": planner.VARIANTS["ssi"],
                   "oracle": {**planner.VARIANTS["ssi"], "depth_channels": 1},
                   "state": dict(use_rgb=False, use_depth=False, use_layout=False, use_tracks=False,
@@ -2158,7 +2159,7 @@ def setting_tags(setting: dict) -> dict[str, str]:
             "state_shift": lambda v: f"±{100 * v:g} cm state shift",
             "start_span": lambda v: f"positions over the starts (≥ {100 * v:g} cm)" if v else
             "positions over every step",
-            "start_fit": lambda v: f"start spread over the {v}",
+            "start_fit": lambda v: {"task": "start spread within each task", "suite": "start spread over the suite"}[v],
             "perception": lambda v: f"{v} perception"}
     unread = UNREAD.get(setting["variant"], ("state_shift", "start_span", "start_fit"))
     if not setting["start_span"]:
