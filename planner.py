@@ -567,7 +567,7 @@ class DAP(nn.Module):
 
         From 10 demonstrations a planner reproduces its demonstrations rather than interpolating between them: on
         held-out scenes its grasp ignores where the object stands. Fitted on every step, a position spans the ~30 cm
-        its object travels, so the ±1.5 cm that tells one start configuration from another is a tenth of the
+        its object travels, so the ±1.2 cm that tells one start configuration from another is a tenth of the
         input's range or less; fitted on the starts it spans [-1, 1] (README, the ceiling ladder). Over a suite's
         starts an object slot can stand 25–70 cm apart from one task to the next (tasks that lay their scenes out
         differently), so it is the spread within a task that tells one start from another. A carried
