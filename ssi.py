@@ -1907,8 +1907,13 @@ def train_config(a) -> tuple[TrainConfig, dict]:
         if v and tc.variant != "state":
             raise ValueError(f"{flag} {v} scales the privileged state, which --variant {tc.variant} "
                              f"does not read; valid only with --variant state")
+    if a.points and not cfgs["planner"].use_tracks:
+        tracked = ", ".join(v for v in VARIANTS if VARIANT_INPUTS[v].get("use_tracks"))
+        raise ValueError(f"--points {a.points} sets how many points are tracked, which --variant {tc.variant} does "
+                         f"not read; valid with {tracked}")
     chosen = {k: v for k, v in (("down_dims", a.unet), ("grid", a.grid), ("keypoints", a.keypoints), ("lr", a.lr),
-                                ("start_span", a.start_span), ("start_fit", a.start_fit)) if v is not None}
+                                ("n_points", a.points), ("start_span", a.start_span), ("start_fit", a.start_fit))
+              if v is not None}
     if a.bf16 is not None:
         chosen["bf16"] = a.bf16
     if chosen:
@@ -1986,7 +1991,8 @@ def cmd_train(a) -> int:
         reads = "oracle" if tc.variant == "oracle" else sampling_of(tc.variant) if reads_ssi(pcfg) else \
             "state" if pcfg.state_dim else "rgb"
         cache_path = os.path.join(perception_dir(tc, tasks, a.data), f"ssi{CACHE_VERSION}-{reads}"
-                                  f"-d{tc.demos}-s{tc.seed}-{pcfg.image_size}-{files_key(files)}.pt")
+                                  f"-d{tc.demos}-s{tc.seed}-{pcfg.image_size}{f'-p{pcfg.n_points}' if pcfg.use_tracks else ''}"
+                                  f"-{files_key(files)}.pt")
         def build_cache():
             atomic_save(build_ssi_cache(composer_of(run, cfgs, tc, device), files, tc.suite, pcfg, device, tc.seed,
                                         tc.text_backend),
@@ -2086,7 +2092,7 @@ def eval_info(result: dict) -> dict:
 # may be stopped and resumed at any cell, and every cell says how many training seeds and rollouts it holds.
 
 SETTING = ("suite", "variant", "robot", "tasks", "demos", "steps", "batch", "lr", "preset", "actions", "unet",
-           "grid", "keypoints", "shift", "state_shift", "start_span", "start_fit", "sampler",
+           "grid", "keypoints", "points", "shift", "state_shift", "start_span", "start_fit", "sampler",
            "action_steps", "perception")   # a row's tags read in this order
 
 
@@ -2115,7 +2121,7 @@ def result_setting(tc: TrainConfig, pcfg, sampler: str | None = None, action_ste
     st = {"suite": tc.suite, "variant": tc.variant, "robot": tc.robot, "tasks": len(task_indices(tc.suite, tc.tasks)),
           "demos": tc.demos, "steps": tc.steps, "batch": tc.batch, "lr": pcfg.lr, "preset": tc.preset,
           "actions": tc.actions, "unet": unet_name(pcfg.down_dims), "grid": pcfg.grid, "keypoints": pcfg.keypoints,
-          "shift": tc.shift, "state_shift": tc.state_shift, "start_span": pcfg.start_span,
+          "points": pcfg.n_points, "shift": tc.shift, "state_shift": tc.state_shift, "start_span": pcfg.start_span,
           "start_fit": pcfg.start_fit,
           "sampler": sampler or tc.sampler, "action_steps": action_steps or pcfg.n_action_steps,
           "perception": perception_name(tc)}
@@ -2147,7 +2153,7 @@ def write_result(result: dict, folder: str = "results") -> str:
 
 TAG_NAMES = {"tasks": lambda v: f"{v} task{'s' * (v != 1)}", "demos": "{} demos", "steps": "{} steps", "batch": "batch {}",
              "lr": "lr {:g}", "preset": "{} preset", "robot": "{}", "unet": "{} unet", "grid": "{0}×{0} grid",
-             "keypoints": "{} keypoints",
+             "keypoints": "{} keypoints", "points": "{} track points",
              "sampler": "{} sampler", "action_steps": "{} actions per chunk", "actions": "{} actions"}
 
 
@@ -2170,7 +2176,7 @@ def setting_tags(setting: dict) -> dict[str, str]:
 
 # what a variant never reads, so that it does not tag its rows: replay trains and samples nothing, state reads no
 # image, and only state reads the state shift and the start span and fit
-UNREAD = {"replay": ("steps", "batch", "lr", "preset", "actions", "unet", "grid", "keypoints", "shift", "state_shift",
+UNREAD = {"replay": ("steps", "batch", "lr", "preset", "actions", "unet", "grid", "keypoints", "points", "shift", "state_shift",
                      "start_span", "start_fit", "sampler", "action_steps"),
           "state": ("shift",)}
 
@@ -2497,6 +2503,7 @@ def cmd_protocol(a) -> int:
             args += ["--unet", unet_name(a.unet)] if a.unet else []
             args += ["--grid", str(a.grid)] if a.grid else []
             args += ["--keypoints", str(a.keypoints)] if a.keypoints else []
+            args += ["--points", str(a.points)] if a.points else []
             args += ["--lr", f"{a.lr:g}"] if a.lr else []
             args += ["--videos", str(a.videos)] if a.videos else []
             args += ["--video-robots", ",".join(a.video_robots)] if a.video_robots else []
@@ -2832,6 +2839,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--keypoints", type=_positive, default=None,
                    help="K spatial-softmax keypoints per view and image modality, read straight into the U-Net's "
                         "condition (default: none)")
+    q.add_argument("--points", type=_positive, default=None,
+                   help="ICMP query points per view, one track token each (default: the preset's, cpu 8, paper 64); "
+                        "variants that read tracks")
     q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS,
                    help="what the planner predicts: the tool positions the demonstrations commanded (default), "
                         "their delta actions, or the positions relative to the tool when the chunk is planned")
@@ -2896,6 +2906,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--unet", type=_unet, default=None, help="planner U-Net channels per level (default: the preset's)")
     q.add_argument("--grid", type=_positive, default=None, help="planner tokens per view side (default: the preset's)")
     q.add_argument("--keypoints", type=_positive, default=None, help="planner keypoints (default: none)")
+    q.add_argument("--points", type=_positive, default=None, help="query points per view (default: the preset's)")
     q.add_argument("--lr", type=_lr, default=None, help="planner peak learning rate (default: the preset's)")
     q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS)
     q.add_argument("--videos", type=_positive, default=None, help="perception's videos per task (default 10)")

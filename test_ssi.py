@@ -2244,6 +2244,23 @@ def test_ssi_ladder_oracle_rung(_ssi_tiny_run):
     assert int(ssi_["scores"].sum()) == 2 * 3                     # red cube, plate and gripper in both views
 
 
+def test_ssi_train_points_sets_the_tracked_points_in_the_cache_the_planner_and_the_result(_ssi_tiny_run):
+    r = _cli(["train", *TINY, "--variant", "oracle", "--steps", "5", "--points", "4", "--out", "runs/oracle-p4"],
+             _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    tc, cfgs = ssi.load_config(str(_ssi_tiny_run / "runs" / "oracle-p4"))
+    assert cfgs["planner"].n_points == 4 != ssi.preset_planner("cpu").n_points
+    # a cache of its own: one built for 8 points must not be read as 4
+    cache = [p for p in (_ssi_tiny_run / "runs" / "_perception").rglob("ssi*-oracle-*-p4-*.pt")]
+    assert len(cache) == 1 and torch.load(cache[0], weights_only=True)["tracks"].shape[2:] == (4, 16, 2)
+    setting = ssi.result_setting(tc, cfgs["planner"])
+    assert setting["points"] == 4 and ssi.setting_tags(setting)["points"] == "4 track points"
+    assert "points" not in ssi.setting_tags(ssi.default_setting("goal", "oracle"))
+    r = _cli(["train", *TINY, "--variant", "dp", "--points", "4", "--out", "runs/dp-p4"], _ssi_tiny_run)
+    assert _one_line_error(r, "--points 4", "--variant dp", "oracle"), r.stderr
+    assert not (_ssi_tiny_run / "runs" / "dp-p4").exists()
+
+
 def test_ssi_hybrid_sampling_queries_more_moving_points(_ssi_tiny_run):
     files = ssi.demo_files(str(_ssi_tiny_run / "data"), "goal", "panda", [0, 1], 3)
     share = ssi.sampling_figures(files, ssi.TrainConfig(suite="goal"), stride=4)
