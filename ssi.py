@@ -2503,7 +2503,7 @@ def cmd_protocol(a) -> int:
             args += ["--unet", unet_name(a.unet)] if a.unet else []
             args += ["--grid", str(a.grid)] if a.grid else []
             args += ["--keypoints", str(a.keypoints)] if a.keypoints else []
-            args += ["--points", str(a.points)] if a.points else []
+            args += ["--points", str(a.points)] if a.points and VARIANT_INPUTS[variant].get("use_tracks") else []
             args += ["--lr", f"{a.lr:g}"] if a.lr else []
             args += ["--videos", str(a.videos)] if a.videos else []
             args += ["--video-robots", ",".join(a.video_robots)] if a.video_robots else []
@@ -2906,7 +2906,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--unet", type=_unet, default=None, help="planner U-Net channels per level (default: the preset's)")
     q.add_argument("--grid", type=_positive, default=None, help="planner tokens per view side (default: the preset's)")
     q.add_argument("--keypoints", type=_positive, default=None, help="planner keypoints (default: none)")
-    q.add_argument("--points", type=_positive, default=None, help="query points per view (default: the preset's)")
+    q.add_argument("--points", type=_positive, default=None,
+                   help="query points per view for the variants that read tracks (default: the preset's)")
     q.add_argument("--lr", type=_lr, default=None, help="planner peak learning rate (default: the preset's)")
     q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS)
     q.add_argument("--videos", type=_positive, default=None, help="perception's videos per task (default 10)")

@@ -2384,6 +2384,10 @@ def test_ssi_protocol_skips_a_cell_eval_has_measured(_ssi_tiny_run):
               "--steps", "5", "--episodes", "1", "--lr", "1e-3"], _ssi_tiny_run)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "measured already" not in r.stdout and "| 2 tasks, 2 demos, 5 steps, lr 0.001 | dp |" in r.stdout
+    # --points goes only to the variants that track points: dp's cell is the one measured above
+    r = _cli(["protocol", "--suite", "goal", "--tasks", "2", "--demos", "2", "--variants", "dp", "--seeds", "0",
+              "--steps", "5", "--episodes", "1", "--points", "4"], _ssi_tiny_run)
+    assert r.returncode == 0 and "goal dp seed 0: measured already" in r.stdout, r.stderr[-3000:]
 
 
 def _constant_plan_misses(env, goal, suite="spatial", **rollout_kw) -> dict:
