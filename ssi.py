@@ -229,6 +229,8 @@ class TrainConfig:
     motion_stride: int = 2          # track windows start every 2nd frame
     motion_size: int = 64           # motion training frames are kept at this size (the cpu model's input)
     boxes_per_phrase: int = 4       # LGOL boxes kept per phrase (a suite has at most two identical objects)
+    proprio: str = "all"            # which proprio the planner reads (PROPRIO_READ): all 17 numbers, the gripper
+                                    # opening alone, or none
     actions: str = "target"         # what the planner predicts: "target" = the tool positions the demonstrations
                                     # commanded, turned back into a delta from the measured pose as each is executed
                                     # (Diffusion Policy's position control, which it found better than velocity
@@ -265,7 +267,8 @@ def module_configs(tc: TrainConfig) -> dict:
     inputs = VARIANT_INPUTS[tc.variant]
     if inputs.get("state_dim"):   # the privileged state is its simulator's (sim.py 55 numbers, LIBERO 108)
         inputs = {**inputs, "state_dim": env_module(tc.suite).STATE_DIM}
-    pcfg = preset_planner(tc.preset, **{"proprio_dim": sim.PROPRIO_DIM, "depth_channels": dcfg.feat_dim,
+    pcfg = preset_planner(tc.preset, **{"proprio_dim": len(range(sim.PROPRIO_DIM)[PROPRIO_READ[tc.proprio]]),
+                                        "depth_channels": dcfg.feat_dim,
                                         "text_dim": TEXT_DIM, **inputs})
     return {"depth": dcfg, "layout": lcfg, "motion": mcfg, "planner": pcfg}
 
@@ -349,6 +352,14 @@ def sampling_of(variant: str) -> str:
 # the object-to-tool offset that an absolute grasp target reads off the state directly.
 
 ACTIONS = ("delta", "target", "relative")
+
+# What of the proprio (tool xyz, rotation columns 0-1, gripper opening, joints; sim.py and libero_env alike) the
+# planner reads. The tool pose and joints say where the arm is, which the images already show; from 10
+# demonstrations a planner that reads them exactly can also key its plan to them instead of to the scene, and a start
+# the demonstrations never had then gets a plan made for another. The gripper opening is what the images show worst.
+# The actions' own conversions (target, relative) always read the whole proprio.
+
+PROPRIO_READ = {"all": slice(0, None), "gripper": slice(9, 10), "none": slice(0, 0)}
 
 
 def target_actions(actions: torch.Tensor, proprio: torch.Tensor, pos_scale: float = sim.SimConfig.pos_scale
@@ -805,9 +816,11 @@ def shift_images(x: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
 
 
-def planner_obs(rgb, dep, boxes, scores, tracks, proprio, text, pcfg, image_size: int, state=None) -> dict:
+def planner_obs(rgb, dep, boxes, scores, tracks, proprio, text, pcfg, image_size: int, state=None,
+                read: str = "all") -> dict:
     """Cached SSI pieces (…, V, …) with any leading dims → the planner's obs dict; the layout map is painted from
-    the boxes at 4× the planner's layout resolution and area-pooled (a box's coverage, not its pixel centres)."""
+    the boxes at 4× the planner's layout resolution and area-pooled (a box's coverage, not its pixel centres);
+    the proprio (…, PROPRIO_DIM) is cut to what `read` names (PROPRIO_READ)."""
     import torch.nn.functional as F
     obs = {}
     if pcfg.use_rgb:
@@ -822,7 +835,8 @@ def planner_obs(rgb, dep, boxes, scores, tracks, proprio, text, pcfg, image_size
         obs["tracks"] = tracks.float()
     if pcfg.text_dim:
         obs["text"] = text.float()
-    obs["proprio"] = proprio.float()
+    if pcfg.proprio_dim:
+        obs["proprio"] = proprio[..., PROPRIO_READ[read]].float()
     if pcfg.state_dim:
         obs["state"] = state.float()
     return obs
@@ -898,7 +912,7 @@ def planner_batch(cache: dict, idx: torch.Tensor, pcfg, tc: TrainConfig, g: torc
     if tc.actions == "relative":
         a = relative_actions(a, proprio[:, -1])
     text = cache["text"][ep][:, None].expand(-1, To, -1)
-    obs = planner_obs(rgb, dep, boxes, scores, tracks, proprio, text, pcfg, cache["image_size"], state)
+    obs = planner_obs(rgb, dep, boxes, scores, tracks, proprio, text, pcfg, cache["image_size"], state, tc.proprio)
     return {k: v.to(device) for k, v in obs.items()}, a.to(device)
 
 
@@ -939,7 +953,8 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
     rank, world = distributed()
     torch.manual_seed(tc.seed)                       # identical initial weights on every rank
     model = planner.DAP(pcfg).to(device)
-    model.set_normalizer(training_actions(cache, pcfg, tc), cache["proprio"], cache["text"], cache.get("state"))
+    model.set_normalizer(training_actions(cache, pcfg, tc), cache["proprio"][:, PROPRIO_READ[tc.proprio]],
+                         cache["text"], cache.get("state"))
     if pcfg.start_span:   # the state's object positions scaled by their spread over the start configurations
         n = pcfg.state_dim // 9   # object slots of 9 numbers, each opening with its position (as translate_scene)
         model.fit_state_to_starts(cache["state"][cache["start"]], [9 * i + d for i in range(n) for d in range(3)],
@@ -1005,26 +1020,27 @@ def train_planner(tc: TrainConfig, pcfg, cache: dict, run: str, device, log: Run
 # only for the To frames each plan uses (every n_action_steps), not for every control step.
 
 def perceive(composer: PerceptionComposer | OracleComposer | None, obs: list[dict], phrases: list[str], pcfg,
-             generators: list, device, text_backend: str = "hash", envs: list | None = None) -> tuple[dict, dict]:
+             generators: list, device, text_backend: str = "hash", envs: list | None = None,
+             proprio_read: str = "all") -> tuple[dict, dict]:
     """B env observations of one task → (the planner's obs step with a leading B, no To dim; the raw SSI (B, …)
     for drawing); env i's ICMP query points are drawn from generators[i]. The oracle reads envs, in the states the
-    observations were made in."""
+    observations were made in; the planner reads the proprio that proprio_read names (PROPRIO_READ)."""
     import torch.nn.functional as F
     text = torch.stack([instruction_vector(o["instruction"], text_backend) for o in obs]).to(device)
     proprio = torch.stack([o["proprio"] for o in obs]).to(device)
     state = torch.stack([o["state"] for o in obs]).to(device) if pcfg.state_dim else None
     if not reads_images(pcfg):                                             # state reads no image
-        return planner_obs(None, None, None, None, None, proprio, text, pcfg, 0, state), {}
+        return planner_obs(None, None, None, None, None, proprio, text, pcfg, 0, state, proprio_read), {}
     x = _float_frames(torch.stack([o["rgb"] for o in obs]), device)        # (B, V, 3, H, W)
     rgb = F.interpolate(x.flatten(0, 1), size=(pcfg.image_size,) * 2, mode="bilinear", antialias=True)
     rgb = rgb.view(*x.shape[:3], *rgb.shape[-2:])
     if not reads_ssi(pcfg):                                                # dp reads RGB + proprio only
-        return planner_obs(rgb, None, None, None, None, proprio, text, pcfg, x.shape[-1]), {}
+        return planner_obs(rgb, None, None, None, None, proprio, text, pcfg, x.shape[-1], read=proprio_read), {}
     ssi = {k: v.to(device) for k, v in composer.from_envs(envs, generators).items()} \
         if isinstance(composer, OracleComposer) else \
         composer(x, [o["instruction"] for o in obs], [phrases] * len(obs), generator=generators)
     step = planner_obs(rgb, ssi["depth"], ssi["boxes"], ssi["scores"], ssi["tracks"], proprio, text, pcfg,
-                       x.shape[-1])
+                       x.shape[-1], read=proprio_read)
     return step, {k: v.cpu() for k, v in ssi.items()}
 
 
@@ -1161,7 +1177,7 @@ def rollouts(envs: list, task: int, composer: PerceptionComposer | None, model, 
         if pcfg.state_dim:   # privileged: the state ceiling's input, read from the simulator
             obs = [{**o, "state": envs[i].state()} for i, o in zip(live, obs)]
         return perceive(composer, obs, phrases, pcfg, [gens[i] for i in live], device, tc.text_backend,
-                        [envs[i] for i in live])
+                        [envs[i] for i in live], tc.proprio)
 
     def act(live, obs):
         nonlocal anchor
@@ -1886,7 +1902,7 @@ def load_perception(run: str, cfgs: dict, tc: TrainConfig, sampling: str, device
 def train_config(a) -> tuple[TrainConfig, dict]:
     """`train`'s flags → the run's TrainConfig and module configs (all stored in its config.json)."""
     tc = TrainConfig(suite=a.suite, robot=a.robot, tasks=a.tasks, demos=a.demos, variant=a.variant,
-                     preset=a.preset, seed=a.seed, actions=a.actions)
+                     preset=a.preset, seed=a.seed, actions=a.actions, proprio=a.proprio)
     for field in ("steps", "batch", "videos", "curve_every", "curve_episodes"):
         if getattr(a, field):
             setattr(tc, field, getattr(a, field))
@@ -1907,6 +1923,9 @@ def train_config(a) -> tuple[TrainConfig, dict]:
         if v and tc.variant != "state":
             raise ValueError(f"{flag} {v} scales the privileged state, which --variant {tc.variant} "
                              f"does not read; valid only with --variant state")
+    if a.proprio != TrainConfig.proprio and tc.variant == "replay":
+        raise ValueError(f"--proprio {a.proprio} sets what a planner reads; --variant replay trains none; valid "
+                         f"with {', '.join(v for v in VARIANTS if v != 'replay')}")
     if a.points and not cfgs["planner"].use_tracks:
         tracked = ", ".join(v for v in VARIANTS if VARIANT_INPUTS[v].get("use_tracks"))
         raise ValueError(f"--points {a.points} sets how many points are tracked, which --variant {tc.variant} does "
@@ -2092,7 +2111,7 @@ def eval_info(result: dict) -> dict:
 # may be stopped and resumed at any cell, and every cell says how many training seeds and rollouts it holds.
 
 SETTING = ("suite", "variant", "robot", "tasks", "demos", "steps", "batch", "lr", "preset", "actions", "unet",
-           "grid", "keypoints", "points", "shift", "state_shift", "start_span", "start_fit", "sampler",
+           "grid", "keypoints", "points", "proprio", "shift", "state_shift", "start_span", "start_fit", "sampler",
            "action_steps", "perception")   # a row's tags read in this order
 
 
@@ -2121,7 +2140,7 @@ def result_setting(tc: TrainConfig, pcfg, sampler: str | None = None, action_ste
     st = {"suite": tc.suite, "variant": tc.variant, "robot": tc.robot, "tasks": len(task_indices(tc.suite, tc.tasks)),
           "demos": tc.demos, "steps": tc.steps, "batch": tc.batch, "lr": pcfg.lr, "preset": tc.preset,
           "actions": tc.actions, "unet": unet_name(pcfg.down_dims), "grid": pcfg.grid, "keypoints": pcfg.keypoints,
-          "points": pcfg.n_points, "shift": tc.shift, "state_shift": tc.state_shift, "start_span": pcfg.start_span,
+          "points": pcfg.n_points, "proprio": tc.proprio, "shift": tc.shift, "state_shift": tc.state_shift, "start_span": pcfg.start_span,
           "start_fit": pcfg.start_fit,
           "sampler": sampler or tc.sampler, "action_steps": action_steps or pcfg.n_action_steps,
           "perception": perception_name(tc)}
@@ -2153,7 +2172,7 @@ def write_result(result: dict, folder: str = "results") -> str:
 
 TAG_NAMES = {"tasks": lambda v: f"{v} task{'s' * (v != 1)}", "demos": "{} demos", "steps": "{} steps", "batch": "batch {}",
              "lr": "lr {:g}", "preset": "{} preset", "robot": "{}", "unet": "{} unet", "grid": "{0}×{0} grid",
-             "keypoints": "{} keypoints", "points": "{} track points",
+             "keypoints": "{} keypoints", "points": "{} track points", "proprio": "proprio: {}",
              "sampler": "{} sampler", "action_steps": "{} actions per chunk", "actions": "{} actions"}
 
 
@@ -2176,8 +2195,8 @@ def setting_tags(setting: dict) -> dict[str, str]:
 
 # what a variant never reads, so that it does not tag its rows: replay trains and samples nothing, state reads no
 # image, and only state reads the state shift and the start span and fit
-UNREAD = {"replay": ("steps", "batch", "lr", "preset", "actions", "unet", "grid", "keypoints", "points", "shift", "state_shift",
-                     "start_span", "start_fit", "sampler", "action_steps"),
+UNREAD = {"replay": ("steps", "batch", "lr", "preset", "actions", "unet", "grid", "keypoints", "points", "proprio",
+                     "shift", "state_shift", "start_span", "start_fit", "sampler", "action_steps"),
           "state": ("shift",)}
 
 
@@ -2498,6 +2517,7 @@ def cmd_protocol(a) -> int:
         for seed in a.seeds:
             args = ["train", "--suite", a.suite, "--robot", a.robot, "--variant", variant, "--seed", str(seed),
                     "--demos", str(a.demos), "--preset", a.preset, "--device", a.device, "--actions", a.actions]
+            args += ["--proprio", a.proprio] if variant != "replay" else []
             args += ["--steps", str(a.steps)] if a.steps else []
             args += ["--tasks", str(a.tasks)] if a.tasks else []
             args += ["--unet", unet_name(a.unet)] if a.unet else []
@@ -2845,6 +2865,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS,
                    help="what the planner predicts: the tool positions the demonstrations commanded (default), "
                         "their delta actions, or the positions relative to the tool when the chunk is planned")
+    q.add_argument("--proprio", default=TrainConfig.proprio, choices=tuple(PROPRIO_READ),
+                   help="the proprio the planner reads: all of it (default: tool pose, gripper, joints), the gripper "
+                        "opening alone, or none")
     q.add_argument("--videos", type=_positive, default=None,
                    help=f"action-free videos per task that depth/layout/motion learn from, shared evenly over "
                         f"--video-robots (default {TrainConfig.videos})")
@@ -2910,6 +2933,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="query points per view for the variants that read tracks (default: the preset's)")
     q.add_argument("--lr", type=_lr, default=None, help="planner peak learning rate (default: the preset's)")
     q.add_argument("--actions", default=TrainConfig.actions, choices=ACTIONS)
+    q.add_argument("--proprio", default=TrainConfig.proprio, choices=tuple(PROPRIO_READ))
     q.add_argument("--videos", type=_positive, default=None, help="perception's videos per task (default 10)")
     q.add_argument("--video-robots", type=_robots, default=None, metavar="R1,R2,...",
                    help="whose videos perception learns from (default: the target robot's own)")

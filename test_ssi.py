@@ -2261,6 +2261,37 @@ def test_ssi_train_points_sets_the_tracked_points_in_the_cache_the_planner_and_t
     assert not (_ssi_tiny_run / "runs" / "dp-p4").exists()
 
 
+def test_ssi_train_proprio_sets_what_the_planner_reads_in_training_rollouts_and_the_result(_ssi_tiny_run):
+    r = _cli(["train", *TINY, "--variant", "state", "--steps", "5", "--proprio", "gripper", "--out",
+              "runs/state-gripper"], _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    tc, cfgs = ssi.load_config(str(_ssi_tiny_run / "runs" / "state-gripper"))
+    pcfg = cfgs["planner"]
+    assert tc.proprio == "gripper" and pcfg.proprio_dim == 1
+    # what it reads of the proprio is the gripper opening alone, the same in training samples and in rollouts
+    proprio = torch.rand(3, 2, sim.PROPRIO_DIM)
+    moved = proprio.clone()
+    moved[..., :9] += 0.1
+    moved[..., 10:] -= 0.2
+    for p in (proprio, moved):
+        obs = ssi.planner_obs(None, None, None, None, None, p, torch.zeros(3, 2, pcfg.text_dim), pcfg, 0,
+                              torch.zeros(3, 2, pcfg.state_dim), "gripper")
+        assert torch.equal(obs["proprio"], proprio[..., 9:10])
+    none = ssi.planner_obs(None, None, None, None, None, proprio, torch.zeros(3, 2, pcfg.text_dim),
+                           ssi.module_configs(ssi.TrainConfig(variant="state", proprio="none"))["planner"], 0,
+                           torch.zeros(3, 2, pcfg.state_dim), "none")
+    assert "proprio" not in none
+    r = _cli(["eval", "--run", "runs/state-gripper", "--episodes", "1"], _ssi_tiny_run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    setting = ssi.result_setting(tc, pcfg)
+    assert setting["proprio"] == "gripper" and ssi.setting_tags(setting)["proprio"] == "proprio: gripper"
+    assert (_ssi_tiny_run / ssi.result_path({"setting": setting, "seed": 0, "eval_seed": 0})).exists()
+    assert "proprio" not in ssi.setting_tags(ssi.default_setting("goal", "state"))
+    r = _cli(["train", *TINY, "--variant", "replay", "--proprio", "none", "--out", "runs/replay-none"], _ssi_tiny_run)
+    assert _one_line_error(r, "--proprio none", "--variant replay", "dp"), r.stderr
+    assert not (_ssi_tiny_run / "runs" / "replay-none").exists()
+
+
 def test_ssi_hybrid_sampling_queries_more_moving_points(_ssi_tiny_run):
     files = ssi.demo_files(str(_ssi_tiny_run / "data"), "goal", "panda", [0, 1], 3)
     share = ssi.sampling_figures(files, ssi.TrainConfig(suite="goal"), stride=4)
