@@ -2172,7 +2172,8 @@ def write_result(result: dict, folder: str = "results") -> str:
 
 TAG_NAMES = {"tasks": lambda v: f"{v} task{'s' * (v != 1)}", "demos": "{} demos", "steps": "{} steps", "batch": "batch {}",
              "lr": "lr {:g}", "preset": "{} preset", "robot": "{}", "unet": "{} unet", "grid": "{0}×{0} grid",
-             "keypoints": "{} keypoints", "points": "{} track points", "proprio": "proprio: {}",
+             "keypoints": "{} keypoints", "points": "{} track points",
+             "proprio": lambda v: {"all": "all proprio", "gripper": "gripper-only proprio", "none": "no proprio"}[v],
              "sampler": "{} sampler", "action_steps": "{} actions per chunk", "actions": "{} actions"}
 
 

@@ -2284,7 +2284,7 @@ def test_ssi_train_proprio_sets_what_the_planner_reads_in_training_rollouts_and_
     r = _cli(["eval", "--run", "runs/state-gripper", "--episodes", "1"], _ssi_tiny_run)
     assert r.returncode == 0, r.stderr[-3000:]
     setting = ssi.result_setting(tc, pcfg)
-    assert setting["proprio"] == "gripper" and ssi.setting_tags(setting)["proprio"] == "proprio: gripper"
+    assert setting["proprio"] == "gripper" and ssi.setting_tags(setting)["proprio"] == "gripper-only proprio"
     assert (_ssi_tiny_run / ssi.result_path({"setting": setting, "seed": 0, "eval_seed": 0})).exists()
     assert "proprio" not in ssi.setting_tags(ssi.default_setting("goal", "state"))
     r = _cli(["train", *TINY, "--variant", "replay", "--proprio", "none", "--out", "runs/replay-none"], _ssi_tiny_run)
