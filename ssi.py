@@ -354,10 +354,10 @@ def sampling_of(variant: str) -> str:
 ACTIONS = ("delta", "target", "relative")
 
 # What of the proprio (tool xyz, rotation columns 0-1, gripper opening, joints; sim.py and libero_env alike) the
-# planner reads. The tool pose and joints say where the arm is, which the images already show; from 10
-# demonstrations a planner that reads them exactly can also key its plan to them instead of to the scene, and a start
-# the demonstrations never had then gets a plan made for another. The gripper opening is what the images show worst.
-# The actions' own conversions (target, relative) always read the whole proprio.
+# planner reads. The tool pose and joints say where the arm is, which the images, and an SSI's tracks, also show: a
+# planner fitted to 10 demonstrations that reads them exactly may key its plan to them rather than to the scene. The
+# gripper opening says whether a grasp has closed. The actions' own conversions (target, relative) always read the
+# whole proprio.
 
 PROPRIO_READ = {"all": slice(0, None), "gripper": slice(9, 10), "none": slice(0, 0)}
 
