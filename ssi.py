@@ -817,10 +817,10 @@ def shift_images(x: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
 
 
 def planner_obs(rgb, dep, boxes, scores, tracks, proprio, text, pcfg, image_size: int, state=None,
-                read: str = "all") -> dict:
+                proprio_read: str = "all") -> dict:
     """Cached SSI pieces (…, V, …) with any leading dims → the planner's obs dict; the layout map is painted from
     the boxes at 4× the planner's layout resolution and area-pooled (a box's coverage, not its pixel centres);
-    the proprio (…, PROPRIO_DIM) is cut to what `read` names (PROPRIO_READ)."""
+    the proprio (…, PROPRIO_DIM) is cut to what `proprio_read` names (PROPRIO_READ)."""
     import torch.nn.functional as F
     obs = {}
     if pcfg.use_rgb:
@@ -836,7 +836,7 @@ def planner_obs(rgb, dep, boxes, scores, tracks, proprio, text, pcfg, image_size
     if pcfg.text_dim:
         obs["text"] = text.float()
     if pcfg.proprio_dim:
-        obs["proprio"] = proprio[..., PROPRIO_READ[read]].float()
+        obs["proprio"] = proprio[..., PROPRIO_READ[proprio_read]].float()
     if pcfg.state_dim:
         obs["state"] = state.float()
     return obs
@@ -1035,12 +1035,13 @@ def perceive(composer: PerceptionComposer | OracleComposer | None, obs: list[dic
     rgb = F.interpolate(x.flatten(0, 1), size=(pcfg.image_size,) * 2, mode="bilinear", antialias=True)
     rgb = rgb.view(*x.shape[:3], *rgb.shape[-2:])
     if not reads_ssi(pcfg):                                                # dp reads RGB + proprio only
-        return planner_obs(rgb, None, None, None, None, proprio, text, pcfg, x.shape[-1], read=proprio_read), {}
+        return planner_obs(rgb, None, None, None, None, proprio, text, pcfg, x.shape[-1],
+                           proprio_read=proprio_read), {}
     ssi = {k: v.to(device) for k, v in composer.from_envs(envs, generators).items()} \
         if isinstance(composer, OracleComposer) else \
         composer(x, [o["instruction"] for o in obs], [phrases] * len(obs), generator=generators)
     step = planner_obs(rgb, ssi["depth"], ssi["boxes"], ssi["scores"], ssi["tracks"], proprio, text, pcfg,
-                       x.shape[-1], read=proprio_read)
+                       x.shape[-1], proprio_read=proprio_read)
     return step, {k: v.cpu() for k, v in ssi.items()}
 
 
@@ -2140,8 +2141,8 @@ def result_setting(tc: TrainConfig, pcfg, sampler: str | None = None, action_ste
     st = {"suite": tc.suite, "variant": tc.variant, "robot": tc.robot, "tasks": len(task_indices(tc.suite, tc.tasks)),
           "demos": tc.demos, "steps": tc.steps, "batch": tc.batch, "lr": pcfg.lr, "preset": tc.preset,
           "actions": tc.actions, "unet": unet_name(pcfg.down_dims), "grid": pcfg.grid, "keypoints": pcfg.keypoints,
-          "points": pcfg.n_points, "proprio": tc.proprio, "shift": tc.shift, "state_shift": tc.state_shift, "start_span": pcfg.start_span,
-          "start_fit": pcfg.start_fit,
+          "points": pcfg.n_points, "proprio": tc.proprio, "shift": tc.shift, "state_shift": tc.state_shift,
+          "start_span": pcfg.start_span, "start_fit": pcfg.start_fit,
           "sampler": sampler or tc.sampler, "action_steps": action_steps or pcfg.n_action_steps,
           "perception": perception_name(tc)}
     return {k: st[k] for k in SETTING}
